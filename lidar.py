@@ -1,0 +1,110 @@
+"""A 2-D LIDAR made of pymunk segment queries.
+
+The paper's supervisor sees the road through a LIDAR: a fan of rays around the car, each
+reporting the distance to the first thing it hits. Here one ray is one
+``pymunk.Space.segment_query_first`` from the sensor's position out to ``max_range``:
+
+    ray k points at  heading + 2πk / n_rays      (k = 0 straight ahead, counter-clockwise)
+    reading k     =  distance to the first shape hit, or max_range if the ray hits nothing
+
+So with ``n_rays`` divisible by 4, ray ``n_rays // 4`` looks left, ``n_rays // 2`` behind and
+``3 * n_rays // 4`` right. The paper's simulator uses 360 rays (one a degree) up to about 80 m;
+that works here too but costs about 1 ms a scan (pymunk has no batched ray query), so the
+highway's default uses fewer rays.
+
+Two pymunk facts matter for a correct scan:
+
+* The sensor must not see its own car. Give the car's shape a ``ShapeFilter`` category and pass
+  that category as ``exclude``: the rays then use a filter whose mask leaves it out.
+* Speed: ``Space.segment_query_first`` wraps the C call ``cpSpaceSegmentQueryFirst`` and
+  builds a Python result object each time, which costs four times the query itself. ``scan``
+  makes the same C call directly with one reused result struct (about 0.7 µs a ray instead of
+  3); ``scan_reference`` does the same scan through the public method, and the tests check the
+  two agree.
+* pymunk caches each shape's bounding box and refreshes it only in ``Space.step`` or
+  ``Space.reindex_shapes_for_body``. A body teleported by setting ``body.position`` is, until
+  then, invisible to segment queries at its new place (and still "seen" at its old one). Pass
+  such bodies as ``moved=`` and they are reindexed before the scan.
+"""
+
+import math
+
+import numpy as np
+import pymunk
+from pymunk._chipmunk_cffi import ffi, lib
+
+
+class Lidar:
+    """A fan of ``n_rays`` evenly spaced rays of length ``max_range`` (metres).
+
+    Args:
+        n_rays: number of rays, at least 1. Ray k points at ``heading + 2πk / n_rays``.
+        max_range: ray length in metres, > 0. A ray that hits nothing reads ``max_range``.
+        radius: thickness of each ray (pymunk's segment-query radius), >= 0. 0 is a thin ray.
+    """
+
+    def __init__(self, n_rays, max_range, radius=0.0):
+        if isinstance(n_rays, bool) or not isinstance(n_rays, (int, np.integer)) or n_rays < 1:
+            raise ValueError(f"n_rays must be a whole number >= 1, got {n_rays!r}")
+        if not (isinstance(max_range, (int, float, np.number)) and math.isfinite(max_range)
+                and max_range > 0):
+            raise ValueError(f"max_range must be a finite number > 0 (metres), got {max_range!r}")
+        if not (isinstance(radius, (int, float, np.number)) and math.isfinite(radius)
+                and radius >= 0):
+            raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
+        self.n_rays = int(n_rays)
+        self.max_range = float(max_range)
+        self.radius = float(radius)
+        # Ray directions relative to the heading, computed once: angle_k = 2πk / n_rays.
+        self.angles = 2.0 * np.pi * np.arange(self.n_rays) / self.n_rays
+        self._fan = self.max_range * np.stack([np.cos(self.angles), np.sin(self.angles)], axis=1)
+        self._hit = ffi.new("cpSegmentQueryInfo *")  # reused by every query of `scan`
+
+    def ray_ends(self, position, heading):
+        """End points (n_rays, 2) of the rays from ``position`` for a car facing ``heading``."""
+        # Rotate the precomputed heading-0 fan by `heading` (cheaper than n_rays cos/sin).
+        c, s = math.cos(heading), math.sin(heading)
+        ends = self._fan @ np.array([[c, s], [-s, c]])
+        ends += position
+        return ends
+
+    def scan(self, space, position, heading, exclude=0, moved=()):
+        """Distances (metres, float64 array of shape ``(n_rays,)``) from ``position``.
+
+        Args:
+            space: the ``pymunk.Space`` to look into.
+            position: (x, y) of the sensor.
+            heading: direction the car faces, in radians (0 = +x).
+            exclude: ``ShapeFilter`` category bits whose shapes the rays pass through (the
+                car carrying the sensor). 0 sees everything.
+            moved: bodies teleported since the last ``space.step``; their bounding boxes
+                are refreshed first so the rays see them where they are now.
+        """
+        for body in moved:
+            space.reindex_shapes_for_body(body)
+        ray_filter = self._filter(exclude)
+        start = (float(position[0]), float(position[1]))
+        query, space_ptr, hit = lib.cpSpaceSegmentQueryFirst, space._space, self._hit
+        out = np.empty(self.n_rays)
+        # One segment query a ray: chipmunk returns the first shape hit (NULL for none) and
+        # fills `hit.alpha`, the fraction of the segment travelled before hitting it.
+        for k, end in enumerate(self.ray_ends(start, heading).tolist()):
+            out[k] = hit.alpha if query(space_ptr, start, end, self.radius, ray_filter, hit) else 1.0
+        return out * self.max_range
+
+    def scan_reference(self, space, position, heading, exclude=0, moved=()):
+        """The same scan through pymunk's public ``Space.segment_query_first`` (slower)."""
+        for body in moved:
+            space.reindex_shapes_for_body(body)
+        ray_filter = self._filter(exclude)
+        start = (float(position[0]), float(position[1]))
+        out = np.full(self.n_rays, self.max_range)
+        for k, end in enumerate(self.ray_ends(start, heading).tolist()):
+            hit = space.segment_query_first(start, end, self.radius, ray_filter)
+            if hit is not None:
+                out[k] = hit.alpha * self.max_range
+        return out
+
+    @staticmethod
+    def _filter(exclude):
+        return pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ exclude)

@@ -1,0 +1,125 @@
+"""LIDAR against analytic ray–box geometry."""
+
+import math
+
+import numpy as np
+import pymunk
+import pytest
+
+from highway import CAT_EGO, Highway
+from lidar import Lidar
+
+
+def box_space(center, size, angle=0.0, category=0b10):
+    """A space holding one kinematic box, its bounding box up to date."""
+    space = pymunk.Space()
+    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+    body.position = center
+    body.angle = angle
+    shape = pymunk.Poly.create_box(body, size)
+    shape.filter = pymunk.ShapeFilter(categories=category)
+    space.add(body, shape)
+    space.reindex_shapes_for_body(body)
+    return space, body
+
+
+def test_ray_straight_at_a_box_face():
+    # Box 4 m long (x) and 10 m wide (y) centred at (10, 0): its near face is the line x = 8.
+    space, _ = box_space((10.0, 0.0), (4.0, 10.0))
+    lidar = Lidar(n_rays=8, max_range=50.0)
+    d = lidar.scan(space, (0.0, 0.0), heading=0.0)
+    assert d[0] == pytest.approx(8.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("heading", [0.1, 0.3, -0.45])
+def test_oblique_ray_hits_face_at_distance_over_cos(heading):
+    # A ray at angle h from the x axis meets the plane x = 8 after 8 / cos(h) metres, as long
+    # as it meets it within the face (|8 tan h| < 5).
+    space, _ = box_space((10.0, 0.0), (4.0, 10.0))
+    lidar = Lidar(n_rays=4, max_range=50.0)
+    d = lidar.scan(space, (0.0, 0.0), heading=heading)
+    assert d[0] == pytest.approx(8.0 / math.cos(heading), rel=1e-9)
+
+
+def test_ray_k_points_at_heading_plus_2pi_k_over_n():
+    # Box above the sensor (at +y): with heading 0 only ray n/4 (90 degrees) hits it, with
+    # heading π/2 only ray 0 does.
+    space, _ = box_space((0.0, 20.0), (2.0, 2.0))
+    lidar = Lidar(n_rays=16, max_range=50.0)
+    d0 = lidar.scan(space, (0.0, 0.0), heading=0.0)
+    assert d0[4] == pytest.approx(19.0)
+    assert np.count_nonzero(d0 < 50.0) == 1
+    d1 = lidar.scan(space, (0.0, 0.0), heading=math.pi / 2)
+    assert d1[0] == pytest.approx(19.0)
+    assert np.count_nonzero(d1 < 50.0) == 1
+
+
+def test_miss_reads_max_range():
+    space, _ = box_space((10.0, 0.0), (4.0, 2.0))
+    lidar = Lidar(n_rays=8, max_range=7.5)  # the box is out of range
+    d = lidar.scan(space, (0.0, 0.0), heading=0.0)
+    assert np.all(d == 7.5)
+
+
+def test_the_carrying_car_is_never_seen():
+    space, _ = box_space((10.0, 0.0), (4.0, 10.0))
+    ego = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+    ego_shape = pymunk.Poly.create_box(ego, (5.0, 2.0))
+    ego_shape.filter = pymunk.ShapeFilter(categories=0b1)
+    space.add(ego, ego_shape)
+    space.reindex_shapes_for_body(ego)
+    lidar = Lidar(n_rays=36, max_range=50.0)
+    seen = lidar.scan(space, (0.0, 0.0), 0.0, exclude=0b1)
+    blind = lidar.scan(space, (0.0, 0.0), 0.0, exclude=0)
+    assert seen[0] == pytest.approx(8.0)
+    assert np.all(blind == 0.0)  # without the filter every ray starts inside the ego's box
+    assert np.count_nonzero(seen < 50.0) < 36
+
+
+def test_teleported_body_needs_reindex():
+    space, body = box_space((10.0, 0.0), (2.0, 2.0))
+    lidar = Lidar(n_rays=4, max_range=50.0)
+    body.position = (0.0, 20.0)  # teleport: the cached bounding box is still at (10, 0)
+    stale = lidar.scan(space, (0.0, 0.0), 0.0)
+    fresh = lidar.scan(space, (0.0, 0.0), 0.0, moved=[body])
+    assert stale[1] == 50.0  # pymunk does not see it at its new place yet
+    assert fresh[1] == pytest.approx(19.0)
+    assert fresh[0] == 50.0
+
+
+def test_fast_scan_equals_public_pymunk_api():
+    env = Highway(vehicles=30)
+    for seed in range(5):
+        env.reset(seed=seed)
+        for heading in (0.0, 0.05, -0.07):
+            pos = (env.x[0], env.y[0])
+            fast = env.lidar.scan(env.space, pos, heading, exclude=CAT_EGO)
+            ref = env.lidar.scan_reference(env.space, pos, heading, exclude=CAT_EGO)
+            np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("lane", [0, 2, 4])
+def test_guard_rails_at_known_lateral_distance(lane):
+    env = Highway(vehicles=0, n_rays=8, lanes=5, lane_width=3.75)
+    obs, _ = env.reset(seed=0, options={"ego_lane": lane})
+    r = env.lidar.max_range
+    y = (lane + 0.5) * 3.75
+    assert obs[2] * r == pytest.approx(5 * 3.75 - y, abs=1e-4)  # ray 2 of 8 looks left
+    assert obs[6] * r == pytest.approx(y, abs=1e-4)             # ray 6 of 8 looks right
+    assert obs[0] == 1.0 and obs[4] == 1.0                      # ahead and behind: open road
+
+
+def test_360_rays_work():
+    env = Highway(n_rays=360)
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (366,)
+    obs, *_ = env.step(0)
+    assert np.all((obs >= 0) & (obs <= 1))
+
+
+@pytest.mark.parametrize("kwargs", [dict(n_rays=0, max_range=1.0), dict(n_rays=2.5, max_range=1.0),
+                                    dict(n_rays=4, max_range=-1.0),
+                                    dict(n_rays=4, max_range=float("nan"))])
+def test_bad_lidar_config(kwargs):
+    with pytest.raises(ValueError):
+        Lidar(**kwargs)
