@@ -1,0 +1,996 @@
+"""AILRS: adversarial imitation learning via random search (Shin & Kim 2019), in plain numpy.
+
+AILRS learns a linear policy from an expert's demonstrations without ever seeing the
+environment's reward. It is GAIL with the policy optimiser swapped for augmented random search
+(ARS, Mania et al. 2018):
+
+* the policy is linear in the normalised state,
+      pi(s) = theta diag(Sigma)^-1/2 (s - mu),   theta in R^{p x n}, action = argmax of p scores,
+  with mu, Sigma the running mean and variance of every state seen in training;
+* a discriminator D(s, a) in (0, 1) is trained to tell the expert's state-action pairs from the
+  policy's, with the least-squares GAN loss;
+* the policy's reward is -log(1 - D(s, a)): high where the pairs look like the expert's;
+* theta moves by random search: N random directions delta_i, a rollout with theta + nu delta_i and
+  one with theta - nu delta_i each, and a step along the directions whose returns differ most.
+
+The first half of this file is Algorithm 1 of the paper, general over any environment with
+gymnasium's reset/step API and a discrete action space; read it next to the paper. Its parts, in
+order: the running state statistics (mu, Sigma), the linear policy, the ARS update of theta, the
+discriminator, rollouts, the resumable training state, and `train`, whose loop follows
+Algorithm 1 line by line. A banner marks where Algorithm 1 ends and the experiment (the command
+line, highway-specific evaluation) begins.
+
+Every departure from the paper is written down where it happens, starting "Departure from the
+paper:". Every random draw comes from one np.random.Generator made from one seed, so the same
+seed gives the same result, with any number of worker processes.
+"""
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import signal
+import tempfile
+import time
+import zipfile
+
+import numpy as np
+
+from bc import normalization_scale, normalize
+
+# D is clipped to [REWARD_EPS, 1 - REWARD_EPS] before the reward -log(1 - D) is taken, so a
+# reward is always finite: between about 1e-6 and -log(1e-6) = 13.8 a step.
+REWARD_EPS = 1e-6
+
+# Version tag written into every saved training state.
+STATE_FORMAT = "ailrs-train-state-v1"
+
+
+# ---------------------------------------------------------------------------------------------
+# Small input checks (bad input raises ValueError naming what was wrong and what is allowed)
+# ---------------------------------------------------------------------------------------------
+
+def _check_int(name, value, low, high=None):
+    """Return `value` as int if it is an integer in [low, high]; else raise ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer; got {value!r}")
+    if value < low or (high is not None and value > high):
+        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be {allowed}; got {value}")
+    return int(value)
+
+
+def _check_float(name, value, *, allow_zero=False):
+    """Return `value` as float if it is finite and > 0 (>= 0 with allow_zero); else ValueError."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not ok or not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        allowed = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite number {allowed}; got {value!r}")
+    return float(value)
+
+
+def _check_array(name, value, shape):
+    """Return `value` as a finite float64 array of `shape` (None in shape: any size there)."""
+    array = np.asarray(value, dtype=np.float64)
+    wrong = any(s is not None and s != a for s, a in zip(shape, array.shape))
+    if array.ndim != len(shape) or wrong:
+        expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {expected}; got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return array
+
+
+def _check_actions(name, actions, length, n_actions):
+    """Return `actions` as an int64 array (length,) with every value in [0, n_actions)."""
+    actions = np.asarray(actions)
+    if actions.shape != (length,):
+        raise ValueError(f"{name} must have shape ({length},), one per state; got {actions.shape}")
+    if not np.issubdtype(actions.dtype, np.integer):
+        raise ValueError(f"{name} must be integers; got dtype {actions.dtype}")
+    if length and (actions.min() < 0 or actions.max() >= n_actions):
+        raise ValueError(f"{name} must lie in [0, {n_actions}); got values from "
+                         f"{actions.min()} to {actions.max()}")
+    return actions.astype(np.int64)
+
+
+# ---------------------------------------------------------------------------------------------
+# mu, Sigma: the running mean and variance of every state seen in training
+# ---------------------------------------------------------------------------------------------
+
+class RunningStat:
+    """Mean and variance of every state pushed so far, per coordinate, numerically stable.
+
+    Keeps the count, the mean and M2 = the sum of squared deviations from the mean (Welford).
+    A batch is folded in with Chan et al.'s parallel formula, which is also how two statistics
+    are merged, so pushing states in pieces or merging two halves gives the mean and variance of
+    all of them (up to rounding).
+
+    Sigma in Algorithm 1 is a covariance matrix but only its diagonal is ever used
+    (diag(Sigma)^-1/2), so only the variances are kept, as ARS does. The normalisation zeroes
+    coordinates whose variance is below bc.VAR_FLOOR instead of dividing by ~0 (see
+    bc.normalization_scale).
+
+    Args:
+        n: the number of state coordinates.
+    """
+
+    def __init__(self, n):
+        n = _check_int("n", n, 1)
+        self._count = 0
+        self._mean = np.zeros(n)
+        self._m2 = np.zeros(n)
+
+    @property
+    def count(self):
+        """Number of states pushed so far (int)."""
+        return self._count
+
+    @property
+    def mean(self):
+        """Mean state, shape (n,) (zeros before any state)."""
+        return self._mean.copy()
+
+    @property
+    def var(self):
+        """Population variance per coordinate, like np.var, shape (n,) (zeros before any state)."""
+        if self._count == 0:
+            return np.zeros_like(self._m2)
+        return self._m2 / self._count
+
+    def _combine(self, count, mean, m2):
+        """Fold in another set of `count` states with mean `mean` and M2 `m2` (Chan et al.)."""
+        if count == 0:
+            return
+        total = self._count + count
+        delta = mean - self._mean
+        self._mean = self._mean + delta * (count / total)
+        self._m2 = self._m2 + m2 + delta * delta * (self._count * count / total)
+        self._count = total
+
+    def push_batch(self, states):
+        """Add a batch of states, array (m, n); m may be 0."""
+        states = _check_array("states", states, (None, self._mean.shape[0]))
+        if states.shape[0] == 0:
+            return
+        batch_mean = states.mean(axis=0)
+        batch_m2 = ((states - batch_mean) ** 2).sum(axis=0)
+        self._combine(states.shape[0], batch_mean, batch_m2)
+
+    def push(self, state):
+        """Add one state, array (n,)."""
+        self.push_batch(np.asarray(state, dtype=np.float64)[None, :])
+
+    def merge(self, other):
+        """Fold another RunningStat of the same size into this one, in place."""
+        if not isinstance(other, RunningStat) or other._mean.shape != self._mean.shape:
+            raise ValueError(f"can only merge a RunningStat with {self._mean.shape[0]} coordinates")
+        self._combine(other._count, other._mean, other._m2)
+
+    def copy(self):
+        """An independent copy."""
+        return RunningStat.from_arrays(**self.to_arrays())
+
+    def to_arrays(self):
+        """The statistic as plain arrays, dict with keys count (int64 scalar), mean, m2 (n,)."""
+        return {"count": np.array(self._count, dtype=np.int64),
+                "mean": self._mean.copy(), "m2": self._m2.copy()}
+
+    @classmethod
+    def from_arrays(cls, count, mean, m2):
+        """Rebuild a RunningStat from `to_arrays()`' count, mean and m2; bad values: ValueError."""
+        mean = _check_array("mean", mean, (None,))
+        m2 = _check_array("m2", m2, mean.shape)
+        count = np.asarray(count)
+        if count.shape != () or not np.issubdtype(count.dtype, np.integer) or count < 0:
+            raise ValueError(f"count must be an integer scalar >= 0; got {count!r}")
+        if np.any(m2 < 0):
+            raise ValueError("m2 (sums of squared deviations) must be >= 0")
+        stat = cls(mean.shape[0])
+        stat._count, stat._mean, stat._m2 = int(count), mean.copy(), m2.copy()
+        return stat
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy: pi(s) = theta diag(Sigma)^-1/2 (s - mu), act = argmax
+# ---------------------------------------------------------------------------------------------
+
+class LinearPolicy:
+    """The linear policy of ARS V2 and AILRS over p discrete actions.
+
+    scores(s) = theta diag(sigma)^-1/2 (s - mu), a vector of p scores; the action is their argmax
+    (ties go to the lowest index, as np.argmax does). Coordinates whose variance is below
+    bc.VAR_FLOOR are zeroed by the normalisation.
+
+    theta diag(sigma)^-1/2 and its product with mu are computed once when the policy is made,
+    so a step costs one matrix-vector product.
+
+    Args:
+        theta: array (p, n), p actions, n state coordinates.
+        mu: array (n,), the mean state.
+        sigma: array (n,), the variance of every coordinate (the diagonal of Sigma), >= 0.
+    """
+
+    def __init__(self, theta, mu, sigma):
+        theta = np.asarray(theta, dtype=np.float64)
+        if theta.ndim != 2 or theta.shape[0] < 1 or theta.shape[1] < 1:
+            raise ValueError(f"theta must be a 2-D array (p actions, n features); "
+                             f"got shape {theta.shape}")
+        self.theta = _check_array("theta", theta, theta.shape).copy()
+        self.mu = _check_array("mu", mu, (theta.shape[1],)).copy()
+        self.sigma = _check_array("sigma", sigma, (theta.shape[1],)).copy()
+        self._weights = self.theta * normalization_scale(self.sigma)   # theta diag(Sigma)^-1/2
+        self._offset = self._weights @ self.mu                          # ... times mu
+
+    @classmethod
+    def initial(cls, n_actions, n_features):
+        """Algorithm 1's Initialize: theta_0 = 0, mu_0 = 0, Sigma_0 = I.
+
+        With theta = 0 every score is 0 and the argmax is action 0, so the untrained policy
+        always picks action 0.
+        """
+        n_actions = _check_int("n_actions", n_actions, 1)
+        n_features = _check_int("n_features", n_features, 1)
+        return cls(np.zeros((n_actions, n_features)), np.zeros(n_features), np.ones(n_features))
+
+    @property
+    def n_actions(self):
+        """p, the number of actions."""
+        return self.theta.shape[0]
+
+    @property
+    def n_features(self):
+        """n, the size of a state."""
+        return self.theta.shape[1]
+
+    def normalize(self, states):
+        """diag(sigma)^-1/2 (s - mu) for a batch of states (m, n) (or one state (n,))."""
+        return normalize(states, self.mu, self.sigma)
+
+    def scores(self, state):
+        """The p scores of one state, array (n,) float64 (not checked: this is the hot path)."""
+        return self._weights @ state - self._offset
+
+    def act(self, state):
+        """The action for one state, array (n,) float64: argmax of the scores, a Python int."""
+        return int(np.argmax(self._weights @ state - self._offset))
+
+    def act_batch(self, states):
+        """The actions for a batch of states (m, n): int64 array (m,)."""
+        states = _check_array("states", states, (None, self.n_features))
+        return np.argmax(states @ self._weights.T - self._offset, axis=1).astype(np.int64)
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy update of Algorithm 1 (ARS V2-t)
+# ---------------------------------------------------------------------------------------------
+
+def top_directions(r_plus, r_minus, top_k):
+    """Indices of the K directions with the largest max(r+, r-), best first.
+
+    Exactly K are kept: ties go to the lower index (a stable sort). ARS's code keeps every
+    direction above a percentile, which can keep more than K on ties.
+
+    Args:
+        r_plus, r_minus: arrays (N,), the returns of the rollouts with theta + nu delta_i and
+            theta - nu delta_i.
+        top_k: K, 1 <= K <= N.
+
+    Returns:
+        int array (K,).
+    """
+    best = np.maximum(r_plus, r_minus)
+    return np.argsort(-best, kind="stable")[:top_k]
+
+
+def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
+    """One ARS step: theta + alpha / (N sigma_R) sum_{i <= K} (r+_(i) - r-_(i)) delta_(i).
+
+    The K directions with the largest max(r+, r-) are kept (`top_directions`); sigma_R is the
+    standard deviation (np.std) of their 2K returns. If sigma_R is 0 (all kept returns equal)
+    there is no direction to prefer, and theta is returned unchanged (a copy).
+
+    The step cannot blow up for a tiny sigma_R: every kept return is within sqrt(2K) sigma_R of
+    their mean, so |r+ - r-| / sigma_R <= 2 sqrt(2K).
+
+    Args:
+        theta: array (p, n), the current theta_t.
+        deltas: array (N, p, n), the sampled directions delta_i.
+        r_plus: array (N,), r(pi_{t,+delta_i}).
+        r_minus: array (N,), r(pi_{t,-delta_i}).
+        step_size: alpha > 0.
+        top_k: K, the number of directions used, 1 <= K <= N.
+
+    Returns:
+        theta_{t+1}, a new array (p, n).
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    if theta.ndim != 2:
+        raise ValueError(f"theta must be a 2-D array (p, n); got shape {theta.shape}")
+    theta = _check_array("theta", theta, theta.shape)
+    deltas = _check_array("deltas", deltas, (None,) + theta.shape)
+    n_directions = deltas.shape[0]
+    if n_directions < 1:
+        raise ValueError("deltas must hold at least one direction")
+    r_plus = _check_array("r_plus", r_plus, (n_directions,))
+    r_minus = _check_array("r_minus", r_minus, (n_directions,))
+    step_size = _check_float("step_size", step_size)
+    top_k = _check_int("top_k", top_k, 1, n_directions)
+
+    keep = top_directions(r_plus, r_minus, top_k)
+    sigma_r = np.std(np.concatenate([r_plus[keep], r_minus[keep]]))
+    if not (np.isfinite(sigma_r) and sigma_r > 0):
+        return theta.copy()
+    # Divided by N sigma_R, as Algorithm 1 writes. ARS (Mania et al.) divides by K (their b)
+    # sigma_R instead: a constant factor N/K on alpha, so an alpha tuned for ARS is N/K times
+    # too small here.
+    step = np.tensordot(r_plus[keep] - r_minus[keep], deltas[keep], axes=1)   # (p, n)
+    return theta + step_size / (n_directions * sigma_r) * step
+
+
+# ---------------------------------------------------------------------------------------------
+# The discriminator D_phi(s, a)
+# ---------------------------------------------------------------------------------------------
+
+def _sigmoid(z):
+    """1 / (1 + exp(-z)) without overflow for any finite z."""
+    e = np.exp(-np.abs(z))
+    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
+class Discriminator:
+    """Logistic model of "this state-action pair is the expert's": D(s_hat, a) in (0, 1).
+
+    D(s_hat, a) = sigmoid(w_a . s_hat + c_a): one weight vector w_a and one bias c_a per action,
+    on the normalised state s_hat. phi = (w, c). All parameters start at 0, so D = 0.5 everywhere.
+
+    Why not one logistic model of the plain concatenation [s, onehot(a)]: its logit would be
+    u . s + v_a, a score of the state plus a bias per action. Whether action a is more
+    expert-like than action b would then be the same in every state, so it could not tell
+    whether an action fits a state, which is all imitation needs.
+
+    The paper gives no architecture for D; this is the simplest that can express "action a fits
+    state s" for the linear policy class.
+
+    Args:
+        n_actions: p.
+        n_features: n, the size of a state.
+        l2: weight of an L2 penalty l2/2 ||w||^2 on the weights (not the biases), >= 0. The
+            least-squares loss on a sigmoid already saturates, so 0 (the default) is fine; a
+            little stops D from growing ever more certain on separable data.
+    """
+
+    def __init__(self, n_actions, n_features, *, l2=0.0):
+        n_actions = _check_int("n_actions", n_actions, 1)
+        n_features = _check_int("n_features", n_features, 1)
+        self.l2 = _check_float("l2", l2, allow_zero=True)
+        self.weights = np.zeros((n_actions, n_features))   # w_a, one row per action
+        self.bias = np.zeros(n_actions)                     # c_a
+
+    def _check_pairs(self, name, states, actions):
+        """Validate normalised states (m, n) and actions (m,); return them as arrays."""
+        states = _check_array(f"{name} states", states, (None, self.weights.shape[1]))
+        actions = _check_actions(f"{name} actions", actions, states.shape[0], self.weights.shape[0])
+        return states, actions
+
+    def _logits(self, states, actions):
+        """w_a . s_hat + c_a for every pair; (m,)."""
+        return (states @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
+
+    def prob(self, states, actions):
+        """D(s_hat, a) for every pair.
+
+        Args:
+            states: array (m, n) of normalised states.
+            actions: int array (m,).
+
+        Returns:
+            array (m,) in [0, 1] (exactly 0 or 1 only when a logit is beyond about +-37).
+        """
+        states, actions = self._check_pairs("", states, actions)
+        return _sigmoid(self._logits(states, actions))
+
+    def _loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
+        """`loss_and_grad` without the input checks."""
+        p = self.weights.shape[0]
+        d_exp = _sigmoid(self._logits(s_exp, a_exp))
+        d_pol = _sigmoid(self._logits(s_pol, a_pol))
+        loss = (0.5 * np.mean((d_exp - 1.0) ** 2) + 0.5 * np.mean(d_pol ** 2)
+                + 0.5 * self.l2 * np.sum(self.weights ** 2))
+        # Chain rule: dL/dD times dD/dz = D (1 - D), per pair, with the 1/m of the means.
+        g_exp = (d_exp - 1.0) * d_exp * (1.0 - d_exp) / d_exp.shape[0]
+        g_pol = d_pol * d_pol * (1.0 - d_pol) / d_pol.shape[0]
+        grad_w = self.l2 * self.weights
+        grad_c = np.zeros(p)
+        for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
+            # dz_j/dw_a = s_hat_j if a_j == a else 0; dz_j/dc_a = [a_j == a].
+            per_action = np.zeros((states.shape[0], p))
+            per_action[np.arange(states.shape[0]), actions] = g
+            grad_w = grad_w + per_action.T @ states
+            grad_c = grad_c + per_action.sum(axis=0)
+        return float(loss), grad_w, grad_c
+
+    def loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
+        """The least-squares GAN loss and its gradient in (w, c).
+
+        L = 1/2 mean_expert[(D - b)^2] + 1/2 mean_policy[(D - a)^2] + l2/2 ||w||^2
+        with the paper's targets b = 1 (expert) and a = 0 (policy).
+
+        (Algorithm 1 writes the gradient inside the square, (grad D - b)^2: a typo. The loss
+        minimised here is the least-squares loss itself, as in the IJCNN version of the paper.)
+
+        Args:
+            s_exp, a_exp: the expert's normalised states (m_e, n) and actions (m_e,), m_e >= 1.
+            s_pol, a_pol: the policy's normalised states (m_p, n) and actions (m_p,), m_p >= 1.
+
+        Returns:
+            (loss, grad_weights (p, n), grad_bias (p,)).
+        """
+        s_exp, a_exp = self._check_pairs("expert", s_exp, a_exp)
+        s_pol, a_pol = self._check_pairs("policy", s_pol, a_pol)
+        if s_exp.shape[0] == 0 or s_pol.shape[0] == 0:
+            raise ValueError("the discriminator needs at least one expert pair and one policy pair")
+        return self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)
+
+    def update(self, s_exp, a_exp, s_pol, a_pol, *, steps, lr):
+        """Plain gradient descent on the least-squares loss; returns the loss after the steps.
+
+        Plain gradient descent (not Adam): no optimiser state to save and resume, and the loss is
+        smooth with a bounded gradient (the sigmoid saturates), so a fixed step is enough.
+
+        Args:
+            s_exp, a_exp, s_pol, a_pol: as in `loss_and_grad`.
+            steps: number of gradient steps, >= 0.
+            lr: step size, > 0.
+
+        Returns:
+            float, the loss at the updated parameters.
+        """
+        s_exp, a_exp = self._check_pairs("expert", s_exp, a_exp)
+        s_pol, a_pol = self._check_pairs("policy", s_pol, a_pol)
+        if s_exp.shape[0] == 0 or s_pol.shape[0] == 0:
+            raise ValueError("the discriminator needs at least one expert pair and one policy pair")
+        steps = _check_int("steps", steps, 0)
+        lr = _check_float("lr", lr)
+        for _ in range(steps):
+            _, grad_w, grad_c = self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)
+            self.weights = self.weights - lr * grad_w
+            self.bias = self.bias - lr * grad_c
+        if not (np.all(np.isfinite(self.weights)) and np.all(np.isfinite(self.bias))):
+            raise FloatingPointError("discriminator parameters became NaN or inf")
+        return self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)[0]
+
+    def reward(self, states, actions):
+        """The policy's reward per pair: -log(1 - D(s_hat, a)), D clipped to [eps, 1 - eps].
+
+        Args:
+            states: array (m, n) of normalised states; actions: int array (m,).
+
+        Returns:
+            array (m,), finite, in [-log(1 - eps), -log(eps)] with eps = REWARD_EPS.
+        """
+        d = np.clip(self.prob(states, actions), REWARD_EPS, 1.0 - REWARD_EPS)
+        return -np.log1p(-d)
+
+    def copy(self):
+        """An independent copy."""
+        return Discriminator.from_arrays(**self.to_arrays())
+
+    def to_arrays(self):
+        """The parameters as plain arrays: dict with keys weights (p, n), bias (p,), l2 (scalar)."""
+        return {"weights": self.weights.copy(), "bias": self.bias.copy(),
+                "l2": np.array(self.l2)}
+
+    @classmethod
+    def from_arrays(cls, weights, bias, l2):
+        """Rebuild a Discriminator from `to_arrays()`' weights, bias, l2; bad values: ValueError."""
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.ndim != 2:
+            raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
+        disc = cls(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)))
+        disc.weights = _check_array("weights", weights, weights.shape).copy()
+        disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
+        return disc
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts
+# ---------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Rollout:
+    """One episode of a policy in an environment.
+
+    Attributes:
+        observations: array (T, n) float64, the states the policy acted on (the state after the
+            last action is not included).
+        actions: int64 array (T,), the action taken in each of those states.
+        env_return: sum of the environment's rewards. AILRS never trains on it: evaluation only.
+        length: T, the number of steps.
+        last_info: the info dict of the last step.
+    """
+    observations: np.ndarray
+    actions: np.ndarray
+    env_return: float
+    length: int
+    last_info: dict
+
+
+def rollout(env, policy, *, seed, max_steps=None):
+    """Run one episode of `policy` in `env` with gymnasium's API.
+
+    env.reset(seed=seed) -> (obs, info), then env.step(action) -> (obs, reward, terminated,
+    truncated, info) until terminated or truncated, or after max_steps steps. Observations are
+    flattened to float64 vectors; actions are passed to the env as plain Python ints.
+
+    Args:
+        env: an environment with gymnasium's reset/step API.
+        policy: anything with `act(state) -> int` and `n_features`, e.g. a LinearPolicy.
+        seed: the seed for env.reset (an int, or None to let the env continue its own stream).
+        max_steps: stop after this many steps (>= 1), or None to run until the env ends the
+            episode (the env must then end it).
+
+    Returns:
+        a Rollout.
+    """
+    if max_steps is not None:
+        max_steps = _check_int("max_steps", max_steps, 1)
+    n = policy.n_features
+    obs, info = env.reset(seed=None if seed is None else int(seed))
+    obs = np.asarray(obs, dtype=np.float64).reshape(-1)
+    if obs.shape != (n,):
+        raise ValueError(f"the env's observation has {obs.size} values; the policy expects {n}")
+    observations, actions, env_return = [], [], 0.0
+    while max_steps is None or len(actions) < max_steps:
+        action = policy.act(obs)
+        observations.append(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        env_return += float(reward)
+        if terminated or truncated:
+            break
+        obs = np.asarray(obs, dtype=np.float64).reshape(n)
+    observations = np.array(observations, dtype=np.float64).reshape(len(actions), n)
+    if not np.all(np.isfinite(observations)):
+        raise ValueError("the env returned an observation with NaN or inf")
+    return Rollout(observations, np.array(actions, dtype=np.int64), env_return, len(actions), info)
+
+
+# Worker processes each own one environment, made (or unpickled) once in `_init_worker`. This
+# global is assigned only inside worker processes, never in the parent and never at import.
+_worker_env = None
+
+
+def _init_worker(env):
+    """Pool initializer: make this worker's own environment; leave Ctrl-C to the parent."""
+    global _worker_env
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker_env = _resolve_env(env)[0]
+
+
+def _run_task(env, task):
+    """Run one rollout task (theta, mu, sigma, seed, max_steps) in `env`."""
+    theta, mu, sigma, seed, max_steps = task
+    return rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
+
+
+def _run_task_in_worker(task):
+    """Run one rollout task in this worker's environment."""
+    return _run_task(_worker_env, task)
+
+
+def _resolve_env(env):
+    """(instance, made_here): `env` itself if it is an environment, else the one env() makes.
+
+    A class (e.g. `MyEnv`) has reset and step too, but is a maker: it is called.
+    """
+    if not isinstance(env, type) and hasattr(env, "reset") and hasattr(env, "step"):
+        return env, False
+    if callable(env):
+        made = env()
+        if not (hasattr(made, "reset") and hasattr(made, "step")):
+            raise ValueError("the env maker must return an environment with reset() and step()")
+        return made, True
+    raise ValueError("env must be an environment with reset() and step(), or a zero-argument "
+                     f"callable that makes one; got {type(env).__name__}")
+
+
+def _env_sizes(env):
+    """(p, n): the number of discrete actions and the size of a flattened observation."""
+    try:
+        n_actions = env.action_space.n
+        obs_shape = tuple(env.observation_space.shape)
+    except (AttributeError, TypeError) as error:
+        raise ValueError("env must have a discrete action_space (with .n) and an "
+                         "observation_space with a .shape") from error
+    if getattr(env.action_space, "start", 0) != 0:
+        raise ValueError("the discrete action space must start at 0")
+    n_actions = _check_int("env.action_space.n", n_actions, 1)
+    n_features = _check_int("the observation size", int(np.prod(obs_shape, dtype=np.int64)), 1)
+    return n_actions, n_features
+
+
+# ---------------------------------------------------------------------------------------------
+# The training state: everything needed to continue a run exactly where it stopped
+# ---------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class TrainState:
+    """Everything `train` needs to continue a run bit-identically.
+
+    Attributes:
+        iteration: t, the number of completed iterations.
+        theta: array (p, n), theta_t.
+        stat: RunningStat of every training state so far (gives mu_t, Sigma_t).
+        disc: Discriminator, phi after iteration t - 1.
+        rng_state: the generator's bit_generator.state (a dict of ints and strings).
+        history: list of per-iteration dicts, one per completed iteration.
+        config: the hyperparameters the run was started with; resuming requires the same.
+    """
+    iteration: int
+    theta: np.ndarray
+    stat: RunningStat
+    disc: Discriminator
+    rng_state: dict
+    history: list
+    config: dict
+
+    def policy(self):
+        """The current policy: LinearPolicy(theta_t, mu_t, Sigma_t)."""
+        return LinearPolicy(self.theta, *_mu_sigma(self.stat))
+
+
+def _mu_sigma(stat):
+    """mu_t, Sigma_t from the running statistic.
+
+    Before any state is seen: Algorithm 1's Initialize, mu_0 = 0, Sigma_0 = I.
+    """
+    if stat.count == 0:
+        return np.zeros_like(stat.mean), np.ones_like(stat.mean)
+    return stat.mean, stat.var
+
+
+def _json_array(value):
+    """A JSON text as a uint8 array (np.savez stores it without pickle)."""
+    return np.frombuffer(json.dumps(value, allow_nan=False).encode("utf-8"), dtype=np.uint8)
+
+
+def save_state(path, state):
+    """Write a TrainState to one .npz file, atomically.
+
+    The file is first written to a temporary file in the same folder, then moved over `path`
+    with os.replace, so `path` always holds either the old state or the complete new one, even
+    if the process dies while writing. Only plain numeric arrays are stored (the generator state,
+    the history and the config as JSON text in uint8 arrays), so loading needs no pickle.
+
+    Args:
+        path: the file to write (written as given; no ".npz" is appended).
+        state: a TrainState.
+    """
+    if not isinstance(state, TrainState):
+        raise ValueError(f"state must be a TrainState; got {type(state).__name__}")
+    stat, disc = state.stat.to_arrays(), state.disc.to_arrays()
+    arrays = {
+        "format": _json_array(STATE_FORMAT),
+        "iteration": np.array(state.iteration, dtype=np.int64),
+        "theta": np.asarray(state.theta, dtype=np.float64),
+        "stat_count": stat["count"], "stat_mean": stat["mean"], "stat_m2": stat["m2"],
+        "disc_weights": disc["weights"], "disc_bias": disc["bias"], "disc_l2": disc["l2"],
+        "rng_state": _json_array(state.rng_state),
+        "history": _json_array(state.history),
+        "config": _json_array(state.config),
+    }
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp_path = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_path, path)
+    except BaseException:
+        if os.path.exists(tmp_path):
+            os.remove(tmp_path)
+        raise
+
+
+def load_state(path):
+    """Read a TrainState written by `save_state`.
+
+    Args:
+        path: the .npz file.
+
+    Returns:
+        a TrainState.
+
+    Raises:
+        FileNotFoundError: if there is no such file.
+        ValueError: if the file is corrupt, truncated, not a training state, or misses a key.
+    """
+    keys = ("format", "iteration", "theta", "stat_count", "stat_mean", "stat_m2",
+            "disc_weights", "disc_bias", "disc_l2", "rng_state", "history", "config")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [key for key in keys if key not in data.files]
+            if missing:
+                raise ValueError(f"missing key(s) {missing}")
+            arrays = {key: data[key] for key in keys}
+        texts = {}
+        for key in ("format", "rng_state", "history", "config"):
+            if arrays[key].dtype != np.uint8 or arrays[key].ndim != 1:
+                raise ValueError(f"{key} must be JSON text stored as a uint8 array")
+            texts[key] = json.loads(arrays[key].tobytes().decode("utf-8"))
+        if texts["format"] != STATE_FORMAT:
+            raise ValueError(f"format is {texts['format']!r}, expected {STATE_FORMAT!r}")
+        iteration = arrays["iteration"]
+        if iteration.shape != () or not np.issubdtype(iteration.dtype, np.integer) or iteration < 0:
+            raise ValueError("iteration must be an integer scalar >= 0")
+        theta = np.asarray(arrays["theta"], dtype=np.float64)
+        if theta.ndim != 2:
+            raise ValueError(f"theta must be 2-D; got shape {theta.shape}")
+        theta = _check_array("theta", theta, theta.shape)
+        stat = RunningStat.from_arrays(arrays["stat_count"], arrays["stat_mean"], arrays["stat_m2"])
+        disc = Discriminator.from_arrays(arrays["disc_weights"], arrays["disc_bias"],
+                                         arrays["disc_l2"])
+        if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
+            raise ValueError("theta, the running statistic and the discriminator disagree in size")
+        history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
+        if not isinstance(history, list) or len(history) != int(iteration) or \
+                not all(isinstance(record, dict) for record in history):
+            raise ValueError("history must be a list of one dict per completed iteration")
+        if not isinstance(config, dict):
+            raise ValueError("config must be a dict")
+        _generator_from_state(rng_state)   # raises ValueError if the state is unusable
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, TypeError, ValueError) as error:
+        # BadZipFile: a corrupt or truncated file; ValueError also covers bad JSON and
+        # UnicodeDecodeError.
+        raise ValueError(f"{path}: not a valid AILRS training state: {error}") from error
+    return TrainState(int(iteration), theta, stat, disc, rng_state, history, config)
+
+
+def _generator_from_state(rng_state):
+    """A numpy Generator (PCG64, what default_rng makes) set to `rng_state`; ValueError if bad."""
+    if not isinstance(rng_state, dict) or rng_state.get("bit_generator") != "PCG64":
+        raise ValueError("rng_state must be the state of a PCG64 bit generator")
+    rng = np.random.Generator(np.random.PCG64())
+    try:
+        rng.bit_generator.state = rng_state
+    except (TypeError, KeyError, ValueError) as error:
+        raise ValueError(f"rng_state is not a usable PCG64 state: {error}") from error
+    return rng
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm 1: the training loop
+# ---------------------------------------------------------------------------------------------
+
+def _check_demos(demos, n_actions, n_features):
+    """Validate demonstrations; return float64 observations (T, n) and int64 actions (T,)."""
+    if isinstance(demos, (tuple, list)) and len(demos) == 2:
+        observations, actions = demos
+    elif hasattr(demos, "observations") and hasattr(demos, "actions"):
+        observations, actions = demos.observations, demos.actions
+    else:
+        raise ValueError("demos must be a pair (observations, actions) or an object with "
+                         ".observations and .actions")
+    observations = np.asarray(observations)
+    if not np.issubdtype(observations.dtype, np.number):
+        raise ValueError(f"demo observations must be numbers; got dtype {observations.dtype}")
+    if observations.ndim != 2 or observations.shape[0] < 1:
+        raise ValueError(f"demo observations must be a non-empty array (T, n); "
+                         f"got shape {observations.shape}")
+    if observations.shape[1] != n_features:
+        raise ValueError(f"demo observations have {observations.shape[1]} values per state; the "
+                         f"env's observations have {n_features}")
+    observations = _check_array("demo observations", observations, observations.shape)
+    actions = _check_actions("demo actions", actions, observations.shape[0], n_actions)
+    return observations, actions
+
+
+def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
+          workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, max_steps=None, callback=None,
+          state=None):
+    """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
+
+    Works with any environment with gymnasium's API and a discrete action space
+    (env.action_space.n actions, env.observation_space.shape observations, flattened). The env's
+    own reward is never used for training; its sum is only recorded (env_return_mean).
+
+    The result depends only on the arguments and `seed` (not on `workers`), provided
+    env.reset(seed=s) fully determines an episode, as gymnasium's API intends.
+
+    Args:
+        env: an environment, or a zero-argument callable that makes one. With workers > 1 each
+            worker process owns its own env: made by calling the maker in the worker, or a copy
+            of the instance (pickled, or inherited on fork). The maker (or instance) must be
+            picklable where the multiprocessing start method is not fork.
+        demos: the expert's demonstrations: a pair (observations (T, n), actions (T,)) or an
+            object with .observations and .actions.
+        iters: the total number of iterations to reach (t goes up to iters). When resuming from
+            `state`, only the iterations from state.iteration to iters are run.
+        n_directions: N, random directions sampled per iteration (2N rollouts).
+        top_k: K, directions used in the update, 1 <= K <= N.
+        step_size: alpha, the ARS step size (divided by N sigma_R, see `ars_update`).
+        noise: nu, the scale of the perturbations theta +- nu delta_i.
+        seed: the one seed every random draw derives from (directions and env seeds).
+        workers: processes that run the rollouts; 1 runs them in this process. The result is
+            bit-identical for any number.
+        disc_steps: gradient steps on the discriminator per iteration.
+        disc_lr: the discriminator's gradient-descent step size. The curvature of its loss grows
+            with the largest eigenvalue of the normalised states' second moment, so with many
+            strongly correlated features a smaller step may be needed.
+        disc_l2: L2 weight on the discriminator's weights (see Discriminator).
+        max_steps: cap on the length of a training rollout, or None to let the env end episodes.
+        callback: called as callback(state, record) after every iteration, with a TrainState
+            snapshot that training never changes afterwards (save it to checkpoint; keep the
+            last one to survive Ctrl-C) and that iteration's history record.
+        state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
+            the same hyperparameters, and is not modified.
+
+    Returns:
+        (policy, history): the LinearPolicy(theta_T, mu_T, Sigma_T), and the list of one dict
+        per iteration (from the first iteration of the run, including resumed ones) with keys
+        iteration, d_expert, d_policy, reward_mean, reward_max, disc_loss, sigma_r,
+        episode_length_mean, env_return_mean, states_seen, theta_norm, seconds.
+
+    Raises:
+        ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
+        stopped; the last TrainState handed to `callback` is consistent.
+    """
+    # -- check the arguments ------------------------------------------------------------------
+    iters = _check_int("iters", iters, 0)
+    n_directions = _check_int("n_directions", n_directions, 1)
+    top_k = _check_int("top_k", top_k, 1, n_directions)
+    step_size = _check_float("step_size", step_size)
+    noise = _check_float("noise", noise)
+    seed = _check_int("seed", seed, 0)
+    workers = _check_int("workers", workers, 1)
+    disc_steps = _check_int("disc_steps", disc_steps, 0)
+    disc_lr = _check_float("disc_lr", disc_lr)
+    disc_l2 = _check_float("disc_l2", disc_l2, allow_zero=True)
+    if max_steps is not None:
+        max_steps = _check_int("max_steps", max_steps, 1)
+    if callback is not None and not callable(callback):
+        raise ValueError("callback must be None or callable as callback(state, record)")
+    config = {"n_directions": n_directions, "top_k": top_k, "step_size": step_size,
+              "noise": noise, "seed": seed, "disc_steps": disc_steps, "disc_lr": disc_lr,
+              "disc_l2": disc_l2, "max_steps": max_steps}
+
+    env_instance, made_here = _resolve_env(env)
+    pool = None
+    try:
+        n_actions, n_features = _env_sizes(env_instance)    # p, n
+        demo_obs, demo_actions = _check_demos(demos, n_actions, n_features)
+
+        # -- Algorithm 1, "Initialize: theta_0 = 0, mu_0 = 0, Sigma_0 = I" (or resume) ----------
+        if state is None:
+            t = 0
+            theta = np.zeros((n_actions, n_features))
+            stat = RunningStat(n_features)     # empty: mu_0 = 0, Sigma_0 = I (see _mu_sigma)
+            disc = Discriminator(n_actions, n_features, l2=disc_l2)
+            rng = np.random.default_rng(seed)
+            history = []
+        else:
+            if not isinstance(state, TrainState):
+                raise ValueError(f"state must be a TrainState or None; got {type(state).__name__}")
+            differing = sorted(key for key in set(config) | set(state.config)
+                               if config.get(key) != state.config.get(key))
+            if differing:
+                raise ValueError(f"state comes from a run with other hyperparameters: {differing} "
+                                 "differ; resume with the same ones")
+            if np.shape(state.theta) != (n_actions, n_features):
+                raise ValueError(f"state's theta has shape {np.shape(state.theta)}; this env needs "
+                                 f"{(n_actions, n_features)}")
+            if state.iteration > iters:
+                raise ValueError(f"state is at iteration {state.iteration}, past iters={iters}")
+            t = state.iteration
+            theta = np.array(state.theta, dtype=np.float64)
+            stat, disc = state.stat.copy(), state.disc.copy()
+            rng = _generator_from_state(state.rng_state)
+            history = list(state.history)
+
+        if workers > 1 and t < iters:
+            pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
+
+        while t < iters:
+            started = time.perf_counter()
+            # mu_t, Sigma_t: frozen for the whole iteration.
+            mu, sigma = _mu_sigma(stat)
+
+            # -- "Sample delta_t = {delta_1, ..., delta_N; delta_i in R^{p x n}} with i.i.d." ----
+            deltas = rng.standard_normal((n_directions, n_actions, n_features))
+            # Departure from the paper: the rollouts of +delta_i and -delta_i share one env seed
+            # (common random numbers), so r+ - r- measures the direction, not the luck of two
+            # different episodes. ARS gives every rollout its own episode.
+            env_seeds = rng.integers(0, 2**31 - 1, size=n_directions)
+
+            # -- "Collect 2N rollouts and their corresponding rewards using the 2N policies"
+            #    pi_{t,+-delta_i}(s) = (theta_t +- nu delta_i) diag(Sigma_t)^-1/2 (s - mu_t).
+            #    Ordered +delta_0, -delta_0, +delta_1, ...; a pool returns them in that order.
+            tasks = []
+            for i in range(n_directions):
+                tasks.append((theta + noise * deltas[i], mu, sigma, int(env_seeds[i]), max_steps))
+                tasks.append((theta - noise * deltas[i], mu, sigma, int(env_seeds[i]), max_steps))
+            if pool is None:
+                rollouts = [_run_task(env_instance, task) for task in tasks]
+            else:
+                rollouts = pool.map(_run_task_in_worker, tasks)
+            policy_obs = np.concatenate([r.observations for r in rollouts])
+            policy_actions = np.concatenate([r.actions for r in rollouts])
+
+            # -- "Update discriminator parameter phi_t": the least-squares loss, expert pairs
+            #    (target b = 1) vs the pairs of all 2N rollouts (target a = 0), all states
+            #    normalised with mu_t, Sigma_t.
+            expert_hat = normalize(demo_obs, mu, sigma)
+            policy_hat = normalize(policy_obs, mu, sigma)
+            disc_loss = disc.update(expert_hat, demo_actions, policy_hat, policy_actions,
+                                    steps=disc_steps, lr=disc_lr)
+
+            # -- "r(pi_{t,(i),+-}) = E_{(s,a) ~ pi_{t,+-delta_i}}[-log(1 - D_phi_t(s, a))]", with
+            #    the just-updated discriminator.
+            # Departure from the paper: the reward of a rollout is the sum over its steps, not the
+            # mean. The mean pays nothing for crashing early: a short episode with a few
+            # expert-like steps would score as well as a full one. (Every step's reward is > 0,
+            # so the sum also pays for staying in the episode, as an expert that does not crash
+            # does.)
+            step_rewards = disc.reward(policy_hat, policy_actions)
+            ends = np.cumsum([r.length for r in rollouts])[:-1]
+            returns = np.array([chunk.sum() for chunk in np.split(step_rewards, ends)])
+            r_plus, r_minus = returns[0::2], returns[1::2]
+
+            # -- "Update the policy parameter theta_t":
+            #    theta_{t+1} = theta_t + alpha / (N sigma_R) sum_{i<=K} [r+_(i) - r-_(i)] delta_(i)
+            theta = ars_update(theta, deltas, r_plus, r_minus, step_size=step_size, top_k=top_k)
+            if not np.all(np.isfinite(theta)):
+                raise FloatingPointError("theta became NaN or inf")
+
+            # -- "Set mu_{t+1}, Sigma_{t+1} to be the mean and covariance of the states
+            #    encountered from the start of training": every state of this iteration's 2N
+            #    training rollouts, added after the iteration (frozen during it). Evaluation
+            #    rollouts never update it.
+            stat.push_batch(policy_obs)
+
+            # -- "t = t + 1", and a record of the iteration.
+            keep = top_directions(r_plus, r_minus, top_k)
+            record = {
+                "iteration": t,
+                "d_expert": float(np.mean(disc.prob(expert_hat, demo_actions))),
+                "d_policy": float(np.mean(disc.prob(policy_hat, policy_actions))),
+                "reward_mean": float(np.mean(returns)),
+                "reward_max": float(np.max(returns)),
+                "disc_loss": float(disc_loss),
+                "sigma_r": float(np.std(np.concatenate([r_plus[keep], r_minus[keep]]))),
+                "episode_length_mean": float(np.mean([r.length for r in rollouts])),
+                "env_return_mean": float(np.mean([r.env_return for r in rollouts])),
+                "states_seen": int(stat.count),
+                "theta_norm": float(np.linalg.norm(theta)),
+                "seconds": time.perf_counter() - started,
+            }
+            t += 1
+            history.append(record)
+            if callback is not None:
+                snapshot = TrainState(t, theta.copy(), stat.copy(), disc.copy(),
+                                      rng.bit_generator.state, list(history), dict(config))
+                callback(snapshot, record)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        if made_here and hasattr(env_instance, "close"):
+            env_instance.close()
+
+    return LinearPolicy(theta, *_mu_sigma(stat)), history
+
+
+# ===== end of Algorithm 1; the experiment (CLI) follows =====
+
+
+def main(argv=None):
+    """The experiment's command line (not written yet)."""
+    raise NotImplementedError("the experiment (CLI) is not written yet")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

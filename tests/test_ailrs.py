@@ -1,0 +1,436 @@
+"""Tests of Algorithm 1 in ailrs.py, each against an independent reference."""
+
+import math
+
+import numpy as np
+import pytest
+
+import ailrs
+from toy_env import ToyEnv, agreement, expert_demos
+
+HISTORY_KEYS = {"iteration", "d_expert", "d_policy", "reward_mean", "reward_max", "disc_loss",
+                "sigma_r", "episode_length_mean", "env_return_mean", "seconds"}
+
+
+def without_timing(history):
+    """History records without the wall-clock field, which differs between runs."""
+    return [{k: v for k, v in record.items() if k != "seconds"} for record in history]
+
+
+# ------------------------------------------------------------------------------ ars_update ---
+
+def test_ars_update_hand_computed_with_tie_broken_by_index():
+    theta = np.array([[1.0, 2.0]])
+    deltas = np.array([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]], [[2.0, -1.0]]])
+    r_plus = np.array([2.0, 3.0, 1.0, 0.0])
+    r_minus = np.array([0.0, 1.0, 2.0, 1.0])
+    # max(r+, r-) = [2, 3, 2, 1]: K = 2 keeps direction 1 (3) and, of the tie 0 / 2 at 2, the
+    # lower index 0. Kept returns {3, 1, 2, 0}: mean 1.5, sigma_R = sqrt(1.25).
+    # Sum: (3 - 1) [0, 1] + (2 - 0) [1, 0] = [2, 2]; step alpha / (N sigma_R) = 0.1 / (4 sqrt 1.25).
+    # theta_new = [1, 2] + 0.2 / 4.47213595 * [1, 1] = [1.04472136, 2.04472136].
+    new = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.1, top_k=2)
+    np.testing.assert_allclose(new, [[1.04472136, 2.04472136]], rtol=1e-8)
+    assert list(ailrs.top_directions(r_plus, r_minus, 2)) == [1, 0]
+    np.testing.assert_array_equal(theta, [[1.0, 2.0]])   # input untouched
+
+
+def test_ars_update_k_equals_n_all_directions():
+    theta = np.zeros((1, 2))
+    deltas = np.array([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])
+    r_plus, r_minus = np.array([1.0, 0.0, 2.0]), np.array([0.0, 2.0, 2.0])
+    # All 3 kept; returns {1, 0, 2, 0, 2, 2}: mean 7/6, var = (1/36 + 49/36 + 25/36 * 3 + 49/36)/6
+    # = 174/216, sigma_R = 0.89752747. Sum: 1 [1, 0] - 2 [0, 1] + 0 = [1, -2].
+    new = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.3, top_k=3)
+    factor = 0.3 / (3 * math.sqrt(174 / 216))
+    np.testing.assert_allclose(new, [[factor, -2 * factor]], rtol=1e-12)
+
+
+def test_ars_update_zero_sigma_returns_unchanged_copy():
+    theta = np.array([[0.5, -0.5]])
+    deltas = np.ones((4, 1, 2))
+    # The kept directions 0 and 1 all returned 5: sigma_R = 0, although the others differ.
+    new = ailrs.ars_update(theta, deltas, np.array([5.0, 5.0, 0.0, 0.0]),
+                           np.array([5.0, 5.0, 0.0, 1.0]), step_size=0.1, top_k=2)
+    np.testing.assert_array_equal(new, theta)
+    assert new is not theta
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(theta=np.zeros(2)), "theta"),
+    (dict(deltas=np.zeros((4, 2, 2))), "deltas"),
+    (dict(r_plus=np.zeros(3)), "r_plus"),
+    (dict(r_minus=np.array([0.0, np.nan, 0.0, 0.0])), "r_minus"),
+    (dict(deltas=np.full((4, 1, 2), np.inf)), "deltas"),
+    (dict(top_k=0), "top_k"),
+    (dict(top_k=5), "top_k"),
+    (dict(top_k=1.5), "top_k"),
+    (dict(step_size=0.0), "step_size"),
+    (dict(step_size=-1.0), "step_size"),
+    (dict(step_size=float("nan")), "step_size"),
+])
+def test_ars_update_bad_input(change, message):
+    args = dict(theta=np.zeros((1, 2)), deltas=np.ones((4, 1, 2)), r_plus=np.arange(4.0),
+                r_minus=np.zeros(4), step_size=0.1, top_k=2)
+    args.update(change)
+    with pytest.raises(ValueError, match=message):
+        ailrs.ars_update(args.pop("theta"), args.pop("deltas"), args.pop("r_plus"),
+                         args.pop("r_minus"), **args)
+
+
+# --------------------------------------------------------------------------- Discriminator ---
+
+def test_discriminator_starts_at_one_half():
+    disc = ailrs.Discriminator(3, 4)
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(disc.prob(rng.normal(size=(5, 4)), [0, 1, 2, 0, 1]), 0.5)
+
+
+def test_discriminator_gradient_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    disc = ailrs.Discriminator(3, 4, l2=0.1)
+    disc.weights = rng.normal(size=(3, 4))
+    disc.bias = rng.normal(size=3)
+    s_exp, a_exp = rng.normal(size=(7, 4)), rng.integers(0, 3, size=7)
+    s_pol, a_pol = rng.normal(size=(9, 4)), rng.integers(0, 3, size=9)
+    _, grad_w, grad_c = disc.loss_and_grad(s_exp, a_exp, s_pol, a_pol)
+
+    def loss_at(weights, bias):
+        probe = ailrs.Discriminator(3, 4, l2=0.1)
+        probe.weights, probe.bias = weights, bias
+        return probe.loss_and_grad(s_exp, a_exp, s_pol, a_pol)[0]
+
+    h = 1e-6
+    numeric_w = np.zeros_like(grad_w)
+    for index in np.ndindex(*grad_w.shape):
+        plus, minus = disc.weights.copy(), disc.weights.copy()
+        plus[index] += h
+        minus[index] -= h
+        numeric_w[index] = (loss_at(plus, disc.bias) - loss_at(minus, disc.bias)) / (2 * h)
+    numeric_c = np.zeros_like(grad_c)
+    for a in range(3):
+        plus, minus = disc.bias.copy(), disc.bias.copy()
+        plus[a] += h
+        minus[a] -= h
+        numeric_c[a] = (loss_at(disc.weights, plus) - loss_at(disc.weights, minus)) / (2 * h)
+    np.testing.assert_allclose(grad_w, numeric_w, rtol=1e-5, atol=1e-10)
+    np.testing.assert_allclose(grad_c, numeric_c, rtol=1e-5, atol=1e-10)
+
+
+def test_discriminator_loss_is_least_squares():
+    disc = ailrs.Discriminator(2, 1)
+    disc.bias = np.array([0.0, math.log(3.0)])       # D = 0.5 for action 0, 0.75 for action 1
+    loss, _, _ = disc.loss_and_grad(np.zeros((2, 1)), [0, 1], np.zeros((1, 1)), [1])
+    # 1/2 mean[(0.5 - 1)^2, (0.75 - 1)^2] + 1/2 (0.75 - 0)^2
+    assert loss == pytest.approx(0.5 * (0.25 + 0.0625) / 2 + 0.5 * 0.5625, rel=1e-12)
+
+
+def test_discriminator_separates_state_action_pairs():
+    rng = np.random.default_rng(2)
+    states = rng.normal(size=(200, 3))
+    states[:, 0] += np.sign(states[:, 0])            # margin: |s0| >= 1
+    expert_actions = (states[:, 0] > 0).astype(np.int64)   # the expert: 1 if s0 > 0 else 0
+    policy_actions = 1 - expert_actions                    # the policy: the other action
+    disc = ailrs.Discriminator(2, 3)
+    disc.update(states, expert_actions, states, policy_actions, steps=300, lr=2.0)
+    assert disc.prob(states, expert_actions).mean() > 0.85
+    assert disc.prob(states, policy_actions).mean() < 0.15
+    # It must use the state: the same action scores differently on the two sides.
+    assert disc.prob(states[:1] * 0 + [[2, 0, 0]], [1])[0] > 0.8
+    assert disc.prob(states[:1] * 0 + [[-2, 0, 0]], [1])[0] < 0.2
+
+
+def test_reward_finite_at_saturated_discriminator():
+    disc = ailrs.Discriminator(2, 1)
+    disc.weights = np.array([[1e300], [-1e300]])
+    rewards = disc.reward(np.array([[1.0], [1.0]]), [0, 1])   # D = 1 and D = 0 exactly
+    assert np.all(np.isfinite(rewards))
+    assert rewards[0] == pytest.approx(-math.log(ailrs.REWARD_EPS))
+    assert 0 < rewards[1] < 2e-6
+
+
+def test_discriminator_bad_input():
+    disc = ailrs.Discriminator(2, 3)
+    with pytest.raises(ValueError, match="states"):
+        disc.prob(np.zeros((2, 4)), [0, 1])
+    with pytest.raises(ValueError, match="actions"):
+        disc.prob(np.zeros((2, 3)), [0, 2])
+    with pytest.raises(ValueError, match="actions"):
+        disc.prob(np.zeros((2, 3)), [0.0, 1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        disc.reward(np.full((1, 3), np.nan), [0])
+    with pytest.raises(ValueError, match="at least one"):
+        disc.update(np.zeros((0, 3)), np.zeros(0, dtype=int), np.zeros((1, 3)), [0],
+                    steps=1, lr=0.1)
+    with pytest.raises(ValueError, match="lr"):
+        disc.update(np.zeros((1, 3)), [0], np.zeros((1, 3)), [0], steps=1, lr=0.0)
+
+
+# ---------------------------------------------------------------------------- RunningStat ---
+
+def test_running_stat_matches_numpy_in_pieces_and_merged():
+    rng = np.random.default_rng(3)
+    # Offset 1e6, spread down to 1e-3: the naive E[x^2] - E[x]^2 would fail here.
+    data = 1e6 + rng.normal(size=(1000, 5)) * [1.0, 2.0, 1e-3, 10.0, 0.5]
+    stat = ailrs.RunningStat(5)
+    start = 0
+    for size in (0, 1, 7, 300, 1, 0, 691):
+        stat.push_batch(data[start:start + size])
+        start += size
+    assert start == 1000 and stat.count == 1000
+    np.testing.assert_allclose(stat.mean, np.mean(data, axis=0), rtol=1e-12)
+    np.testing.assert_allclose(stat.var, np.var(data, axis=0), rtol=1e-6)
+
+    first, second = ailrs.RunningStat(5), ailrs.RunningStat(5)
+    first.push_batch(data[:400])
+    for row in data[400:]:
+        second.push(row)
+    first.merge(second)
+    assert first.count == 1000
+    np.testing.assert_allclose(first.mean, np.mean(data, axis=0), rtol=1e-12)
+    np.testing.assert_allclose(first.var, np.var(data, axis=0), rtol=1e-6)
+
+    again = ailrs.RunningStat.from_arrays(**first.to_arrays())
+    np.testing.assert_array_equal(again.mean, first.mean)
+    np.testing.assert_array_equal(again.var, first.var)
+    copy = first.copy()
+    copy.push_batch(data[:10])
+    assert first.count == 1000 and copy.count == 1010
+
+
+def test_near_zero_variance_coordinate_normalises_to_zero():
+    rng = np.random.default_rng(4)
+    data = np.column_stack([rng.normal(size=100), np.full(100, 7.0),
+                            7.0 + 1e-6 * rng.normal(size=100)])   # variance ~1e-12 < floor
+    stat = ailrs.RunningStat(3)
+    stat.push_batch(data)
+    policy = ailrs.LinearPolicy(np.ones((2, 3)), stat.mean, stat.var)
+    normalised = policy.normalize(data + [0.0, 5.0, 5.0])
+    assert np.all(np.isfinite(normalised))
+    np.testing.assert_array_equal(normalised[:, 1:], 0.0)
+    assert np.std(normalised[:, 0]) == pytest.approx(1.0)
+
+
+def test_running_stat_empty_and_bad_input():
+    stat = ailrs.RunningStat(2)
+    assert stat.count == 0
+    np.testing.assert_array_equal(stat.mean, 0.0)
+    np.testing.assert_array_equal(stat.var, 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        stat.push_batch(np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="NaN"):
+        stat.push_batch(np.array([[np.nan, 0.0]]))
+    with pytest.raises(ValueError, match="merge"):
+        stat.merge(ailrs.RunningStat(3))
+    with pytest.raises(ValueError, match="n"):
+        ailrs.RunningStat(0)
+
+
+# --------------------------------------------------------------------------- LinearPolicy ---
+
+def test_initial_policy_always_picks_action_zero():
+    policy = ailrs.LinearPolicy.initial(5, 3)
+    rng = np.random.default_rng(5)
+    assert all(policy.act(rng.normal(size=3) * 100) == 0 for _ in range(20))
+    np.testing.assert_array_equal(policy.mu, 0.0)
+    np.testing.assert_array_equal(policy.sigma, 1.0)
+
+
+def test_policy_scores_by_hand():
+    theta = np.array([[1.0, 2.0], [3.0, -1.0]])
+    policy = ailrs.LinearPolicy(theta, mu=[1.0, 0.0], sigma=[4.0, 1.0])
+    # s = [3, 2]: s_hat = [(3 - 1) / 2, 2 / 1] = [1, 2]; scores [1 + 4, 3 - 2] = [5, 1].
+    np.testing.assert_allclose(policy.scores(np.array([3.0, 2.0])), [5.0, 1.0])
+    assert policy.act(np.array([3.0, 2.0])) == 0
+    # s = [5, 0]: s_hat = [2, 0]; scores [2, 6] -> action 1.
+    np.testing.assert_allclose(policy.scores(np.array([5.0, 0.0])), [2.0, 6.0])
+    assert policy.act(np.array([5.0, 0.0])) == 1
+    assert type(policy.act(np.array([5.0, 0.0]))) is int
+    np.testing.assert_array_equal(policy.act_batch([[3.0, 2.0], [5.0, 0.0]]), [0, 1])
+    # A zero-variance coordinate counts as 0: s_hat = [1, 0]; scores [1, 3].
+    zeroed = ailrs.LinearPolicy(theta, mu=[1.0, 0.0], sigma=[4.0, 0.0])
+    np.testing.assert_allclose(zeroed.scores(np.array([3.0, 1e9])), [1.0, 3.0])
+    # A tie goes to the lowest index.
+    tied = ailrs.LinearPolicy([[1.0, 0.0], [1.0, 0.0]], [0.0, 0.0], [1.0, 1.0])
+    assert tied.act(np.array([1.0, 1.0])) == 0
+
+
+def test_policy_bad_input():
+    with pytest.raises(ValueError, match="theta"):
+        ailrs.LinearPolicy(np.zeros(3), np.zeros(3), np.ones(3))
+    with pytest.raises(ValueError, match="mu"):
+        ailrs.LinearPolicy(np.zeros((2, 3)), np.zeros(2), np.ones(3))
+    with pytest.raises(ValueError, match="sigma"):
+        ailrs.LinearPolicy(np.zeros((2, 3)), np.zeros(3), [1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="theta"):
+        ailrs.LinearPolicy(np.full((2, 3), np.nan), np.zeros(3), np.ones(3))
+
+
+# ------------------------------------------------------------------------------- rollouts ---
+
+def test_rollout_record():
+    env = ToyEnv(episode_length=7)
+    record = ailrs.rollout(env, ailrs.LinearPolicy.initial(3, 4), seed=11)
+    assert record.length == 7 and record.observations.shape == (7, 4)
+    assert record.observations.dtype == np.float64 and record.actions.dtype == np.int64
+    np.testing.assert_array_equal(record.actions, 0)
+    assert record.last_info["t"] == 7
+    first_obs, _ = ToyEnv().reset(seed=11)
+    np.testing.assert_array_equal(record.observations[0], first_obs)
+    assert ailrs.rollout(env, ailrs.LinearPolicy.initial(3, 4), seed=11, max_steps=3).length == 3
+    with pytest.raises(ValueError, match="observation"):
+        ailrs.rollout(env, ailrs.LinearPolicy.initial(3, 5), seed=0)
+
+
+# ---------------------------------------------------------------------------------- train ---
+
+@pytest.fixture(scope="module")
+def demos():
+    return expert_demos(n_episodes=20)
+
+
+def test_train_imitates_the_expert(demos):
+    initial = agreement(ailrs.LinearPolicy.initial(3, 4))
+    policy, history = ailrs.train(ToyEnv(), demos, iters=40, seed=0)
+    trained = agreement(policy)
+    assert initial < 0.45
+    assert trained > 0.8, (initial, trained)
+    assert len(history) == 40 and HISTORY_KEYS <= set(history[0])
+    assert [record["iteration"] for record in history] == list(range(40))
+    for record in history:
+        assert all(np.isfinite(value) for value in record.values())
+    # The running statistic saw every state of the 2N training rollouts of every iteration.
+    assert history[-1]["states_seen"] == 40 * 32 * 20
+
+
+def test_reward_is_the_sum_over_steps(demos):
+    # With no discriminator steps D = 0.5 everywhere, so a step earns -log(1 - 0.5) = log 2 and
+    # a rollout earns log 2 times its length; with equal lengths sigma_R = 0 and theta stays 0.
+    policy, history = ailrs.train(ToyEnv(), demos, iters=2, disc_steps=0, seed=0)
+    np.testing.assert_array_equal(policy.theta, 0.0)
+    assert history[0]["reward_mean"] == pytest.approx(math.log(2) * 20)
+    _, history = ailrs.train(ToyEnv(max_mistakes=2), demos, iters=2, disc_steps=0, seed=0)
+    assert history[0]["reward_mean"] == pytest.approx(
+        math.log(2) * history[0]["episode_length_mean"])
+    assert history[0]["sigma_r"] > 0
+
+
+def test_plus_and_minus_rollouts_share_an_env_seed(demos):
+    class SeedRecordingEnv(ToyEnv):
+        def reset(self, *, seed=None, options=None):
+            self.seeds.append(seed)
+            return super().reset(seed=seed, options=options)
+
+    env = SeedRecordingEnv()
+    env.seeds = []
+    ailrs.train(env, demos, iters=2, n_directions=5, top_k=2, seed=0)
+    assert len(env.seeds) == 2 * 2 * 5 and all(type(s) is int for s in env.seeds)
+    assert env.seeds[0::2] == env.seeds[1::2]             # +delta_i and -delta_i: one episode
+    assert len(set(env.seeds[0::2])) == 10                # every direction its own episode
+
+
+def test_train_stays_finite_with_a_wild_discriminator(demos):
+    policy, history = ailrs.train(ToyEnv(), demos, iters=5, disc_lr=1e6, seed=0)
+    assert np.all(np.isfinite(policy.theta))
+    assert all(np.isfinite(record["reward_max"]) for record in history)
+
+
+def test_same_seed_same_result(demos):
+    first, history_1 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=7)
+    second, history_2 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=7)
+    other, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=8)
+    np.testing.assert_array_equal(first.theta, second.theta)
+    np.testing.assert_array_equal(first.mu, second.mu)
+    assert without_timing(history_1) == without_timing(history_2)
+    assert not np.array_equal(first.theta, other.theta)
+
+
+def test_workers_give_the_same_result(demos):
+    def make():
+        return ToyEnv(max_mistakes=3)
+    serial, history_1 = ailrs.train(make, demos, iters=4, seed=3, workers=1)
+    parallel, history_2 = ailrs.train(make, demos, iters=4, seed=3, workers=2)
+    from_instance, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=4, seed=3, workers=2)
+    np.testing.assert_array_equal(serial.theta, parallel.theta)
+    np.testing.assert_array_equal(serial.sigma, parallel.sigma)
+    np.testing.assert_array_equal(serial.theta, from_instance.theta)
+    assert without_timing(history_1) == without_timing(history_2)
+
+
+def test_interrupt_and_resume_is_bit_identical(demos, tmp_path):
+    kwargs = dict(iters=8, seed=5, n_directions=6, top_k=3)
+    uninterrupted, history = ailrs.train(ToyEnv(max_mistakes=4), demos, **kwargs)
+
+    path = tmp_path / "state.npz"
+
+    def checkpoint_then_interrupt(state, record):
+        ailrs.save_state(path, state)
+        if state.iteration == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        ailrs.train(ToyEnv(max_mistakes=4), demos, workers=2, callback=checkpoint_then_interrupt,
+                    **kwargs)
+    state = ailrs.load_state(path)
+    assert state.iteration == 3 and len(state.history) == 3
+    resumed, resumed_history = ailrs.train(ToyEnv(max_mistakes=4), demos, state=state, **kwargs)
+    np.testing.assert_array_equal(resumed.theta, uninterrupted.theta)
+    np.testing.assert_array_equal(resumed.mu, uninterrupted.mu)
+    np.testing.assert_array_equal(resumed.sigma, uninterrupted.sigma)
+    assert without_timing(resumed_history) == without_timing(history)
+    assert state.iteration == 3                      # the loaded state was not modified
+    with pytest.raises(ValueError, match="step_size"):
+        ailrs.train(ToyEnv(max_mistakes=4), demos, state=state, **dict(kwargs, step_size=0.1))
+
+
+def test_load_state_rejects_bad_files(demos, tmp_path):
+    states = []
+    ailrs.train(ToyEnv(), demos, iters=1, callback=lambda state, record: states.append(state))
+    good = tmp_path / "good.npz"
+    ailrs.save_state(good, states[-1])
+    assert [p.name for p in tmp_path.iterdir()] == ["good.npz"]   # no temp file left behind
+    loaded = ailrs.load_state(good)
+    np.testing.assert_array_equal(loaded.theta, states[-1].theta)
+    assert loaded.rng_state == states[-1].rng_state
+
+    raw = good.read_bytes()
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(raw[: len(raw) // 2])
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip file at all")
+    missing = tmp_path / "missing.npz"
+    with np.load(good) as data:
+        np.savez(missing, **{k: data[k] for k in data.files if k != "theta"})
+    for path, message in ((truncated, "not a valid"), (garbage, "not a valid"),
+                          (missing, "theta")):
+        with pytest.raises(ValueError, match=message):
+            ailrs.load_state(path)
+    with pytest.raises(FileNotFoundError):
+        ailrs.load_state(tmp_path / "absent.npz")
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(demos=(np.zeros((5, 3)), np.zeros(5, dtype=int))), "4"),
+    (dict(demos=(np.zeros((5, 4)), np.zeros(4, dtype=int))), "actions"),
+    (dict(demos=(np.zeros((5, 4)), np.full(5, 3))), r"\[0, 3\)"),
+    (dict(demos=(np.full((5, 4), np.nan), np.zeros(5, dtype=int))), "NaN"),
+    (dict(demos=np.zeros((5, 4))), "demos"),
+    (dict(top_k=17), "top_k"),
+    (dict(noise=0.0), "noise"),
+    (dict(workers=0), "workers"),
+    (dict(iters=-1), "iters"),
+    (dict(max_steps=0), "max_steps"),
+    (dict(env=42), "env"),
+])
+def test_train_bad_input(demos, change, message):
+    args = dict(env=ToyEnv(), demos=demos, iters=1)
+    args.update(change)
+    with pytest.raises(ValueError, match=message):
+        ailrs.train(args.pop("env"), args.pop("demos"), **args)
+
+
+def test_demos_as_an_object(demos):
+    class Demos:
+        observations, actions = demos
+    policy, _ = ailrs.train(ToyEnv(), Demos(), iters=2, seed=0)
+    reference, _ = ailrs.train(ToyEnv(), demos, iters=2, seed=0)
+    np.testing.assert_array_equal(policy.theta, reference.theta)
