@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from highway import Highway
+from highway import DEFAULTS, Highway
 
 # highway-env's highway-v0: 4 lanes, 50 vehicles, 15 Hz physics, 1 Hz decisions; with
 # LidarObservation's 16 cells up to 60 m. highway-v0 itself does about 5.3 decision steps a
@@ -45,7 +45,9 @@ def main(argv=None):
     steps = 1000 if args.quick else args.steps
     if steps < 1:
         parser.exit(2, "bench.py: --steps must be >= 1\n")
-    rows = [("defaults (5 lanes, 24 vehicles, 10/2 Hz, 32 rays)", {}),
+    d = DEFAULTS
+    rows = [(f"defaults ({d['lanes']} lanes, {d['vehicles']} vehicles, "
+             f"{d['physics_hz']}/{d['decision_hz']} Hz, {d['n_rays']} rays)", {}),
             ("paper's LIDAR (defaults with 360 rays)", dict(n_rays=360)),
             ("highway-v0 settings (4 lanes, 50 vehicles, 15/1 Hz, 16 rays)", HIGHWAY_V0)]
     print(f"{'setting':64s} {'steps/s':>9s}")

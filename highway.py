@@ -110,7 +110,7 @@ CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100
 
 DEFAULTS = dict(
     lanes=5,                 # number of lanes (the paper's simulator: 5), at least 2
-    vehicles=24,             # other vehicles around the ego (the paper's: 0 to 32)
+    vehicles=12,             # other vehicles around the ego (the paper's: 0 to 32)
     physics_hz=10,           # physics substeps a second
     decision_hz=2,           # supervisor decisions a second; physics_hz must be a multiple
     n_rays=32,               # LIDAR rays (the paper's simulator: 360, which works but is slower)

@@ -129,7 +129,7 @@ def test_traffic_follower_keeps_a_safe_gap_behind_a_braking_leader():
 
 @pytest.mark.parametrize("action", [DECELERATE, ACCELERATE])
 def test_recycling_keeps_the_count_and_the_density(action):
-    env = Highway(episode_seconds=1000.0)
+    env = Highway(episode_seconds=1000.0, vehicles=24)
     env.reset(seed=4)
     near0 = None
     nears = []

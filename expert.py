@@ -1,0 +1,545 @@
+"""The expert driver and its demonstrations.
+
+Imitation is only as good as the driver it imitates. `Expert` is a rule-based supervisor that
+decides from **the same observation the learner sees** (the LIDAR ranges and the six extras of
+`highway.py`), never from the simulator's state. So a learner can in principle match it, and
+"would the expert have chosen this action here?" can be asked on any state a learner visits.
+
+How it drives, in order of priority (see `Expert.act`):
+
+1. Blocked (a vehicle within `block_distance` ahead in its lane, or the front warning on): pass
+   it. Change to the left lane if the left warning is off and the LIDAR shows that lane clear
+   for at least `pass_margin` metres further than the current lane; otherwise the same on the
+   right. That is MOBIL's incentive (is the other lane better?) and safety test (the warning:
+   no vehicle beside, none closing in from behind) read off the observation.
+2. Still blocked (no lane to pass in): follow, and slow down (lower the set-speed) when the
+   front warning is on and the ego is faster than the vehicle ahead.
+3. Otherwise keep right: return to the right lane when its warning is off and the LIDAR sees
+   it free as far ahead as a slower car would matter (`block_seconds`). The default 32 rays see
+   only about 26 m into the next lane (`Expert.side_horizon`), too short for that, so with
+   them the expert does not return right; with the paper's 360 rays it does.
+4. Otherwise cruise near the top of the speed band: accelerate below `cruise_fraction` of the
+   top speed, else keep.
+
+It never starts a change into a car or a road edge: the side warnings flag both, and a warning
+forbids the change. It has no memory; it tells that a lane change is under way from where the
+guard rails are (`Expert.lateral_offset`): away from a lane's centre, or with a rail hidden by a
+vehicle beside, it decides no lane change and lets the manoeuvre under way run on.
+
+The LIDAR's reach into a side lane: a ray at angle α crosses the next lane's band (lateral
+offset ½ to 1½ lane widths) only between ½w/tan α and 1½w/tan α ahead, so with 32 rays a car in
+the next lane is seen up to about 26 m ahead and no further; more rays see further.
+
+Demonstrations (`record`, `save`, `load`) follow imitation's trajectories: per-episode
+observations and actions, each episode's seed and whether it ended by collision, plus the
+per-episode metrics. Files are one `.npz` of plain arrays with a JSON metadata record, written
+atomically, checked by a SHA-256 digest and loaded with ``allow_pickle=False``.
+
+    python expert.py --episodes 20 --out demos.npz    # record demonstrations
+    python expert.py --watch                          # watch the expert drive
+    python expert.py --compare 50                     # expert vs keep-lane vs random table
+"""
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
+                     RIGHT, Highway)
+
+VERSION = "0.1.0"
+DEMOS_FORMAT = "ailrs-demonstrations-v1"
+
+
+# ----------------------------------------------------------------------------------------------
+# The expert
+# ----------------------------------------------------------------------------------------------
+class Expert:
+    """A rule-based highway driver reading only the observation.
+
+    Args:
+        config: the highway's config (``env.config``): the expert needs the sensor's calibration
+            (``n_rays``, ``lidar_range``, ``lane_width``, ``speed_max_kmh``), not its state.
+        block_seconds: s; a slower vehicle ahead within 10 m + this many seconds of the ego's
+            speed is worth passing (the cruise control would settle about 1.5 s behind it).
+        pass_margin: m; change lanes only if the other lane is clear this much further ahead.
+        cruise_fraction: accelerate while slower than this fraction of the top speed.
+    """
+
+    def __init__(self, config=None, *, block_seconds=2.5, pass_margin=10.0,
+                 cruise_fraction=0.97):
+        c = dict(DEFAULTS, **(config or {}))
+        self.n_rays = int(c["n_rays"])
+        self.lidar_range = float(c["lidar_range"])
+        self.lane_width = float(c["lane_width"])
+        self.road_width = int(c["lanes"]) * self.lane_width
+        self.speed_max = float(c["speed_max_kmh"]) / 3.6
+        self.block_seconds = float(block_seconds)
+        self.pass_margin = float(pass_margin)
+        self.cruise_fraction = float(cruise_fraction)
+        angles = 2.0 * np.pi * np.arange(self.n_rays) / self.n_rays
+        self._cos = np.cos(angles)
+        self._sin = np.abs(np.sin(angles))
+        # Forward-facing rays towards each side (0 < α < 90° on the left).
+        self._left = np.flatnonzero((np.sin(angles) > 1e-6) & (self._cos > 1e-6))
+        self._right = np.flatnonzero((np.sin(angles) < -1e-6) & (self._cos > 1e-6))
+        # The rays nearest straight left and right: they find the guard rails. (Exactly
+        # abeam when n_rays is a multiple of 4; a ray at 90° reads the rail's distance over
+        # cos ψ, within 0.4 % for the ≤ 5° headings of a lane change.)
+        self._abeam_left = int(np.argmin(np.abs(angles - np.pi / 2)))
+        self._abeam_right = int(np.argmin(np.abs(angles - 3 * np.pi / 2)))
+        # How far ahead the rays see the next lane without a blind stretch: ray k crosses
+        # that lane's band (see `side_clearance`) from ½w/tan α_k to (1½w − 0.4)/tan α_k
+        # ahead; walk the rays from abeam towards straight ahead while the bands touch.
+        horizon = 0.0
+        for k in sorted(self._left, key=lambda k: self._cos[k]):
+            tan = self._sin[k] / self._cos[k]
+            near = 0.5 * self.lane_width / tan
+            far = min((1.5 * self.lane_width - 0.4) / tan, self.lidar_range * self._cos[k])
+            if horizon and near > horizon:
+                break
+            horizon = max(horizon, far)
+        self.side_horizon = horizon
+
+    @classmethod
+    def for_env(cls, env, **kwargs):
+        return cls(env.config, **kwargs)
+
+    def lateral_offset(self, obs):
+        """The ego's offset (m) from its lane's centre, read off the guard rails, or None.
+
+        The rays abeam read the distance to each guard rail unless a vehicle beside hides it.
+        If the two distances add up to the road's width, the position across the road is
+        known from both. If not, one of them hit a vehicle; each side alone then gives a
+        position, and the one nearer a lane centre is taken: a vehicle's near side, seen
+        from a centred ego, lies 1 m inside a lane line, i.e. 0.875 m off any lane centre,
+        so it never passes for a centred ego. None if neither side looks like a rail.
+        An offset well away from 0 means a lane change is under way.
+        """
+        to_left = obs[self._abeam_left] * self.lidar_range * self._sin[self._abeam_left]
+        to_right = obs[self._abeam_right] * self.lidar_range * self._sin[self._abeam_right]
+        if abs(to_left + to_right - self.road_width) < 0.4:
+            return self._offset(0.5 * (to_right + self.road_width - to_left))
+        offsets = [self._offset(y) for y in (to_right, self.road_width - to_left)]
+        best = min(offsets, key=abs)
+        return best if abs(best) < 0.3 else None
+
+    def _offset(self, y):
+        """Offset of a lateral position y (m from the right rail) from its lane's centre."""
+        return float(y - (math.floor(y / self.lane_width) + 0.5) * self.lane_width)
+
+    def side_clearance(self, obs, rays):
+        """Metres ahead that the next lane on one side is seen clear (inf if no hit there).
+
+        A ray's hit is in the next lane if it lands between ½ lane width and 1½ lane widths
+        minus 0.4 m to the side: the near and far sides of a car centred in that lane lie at
+        w − 1 m and w + 1 m, a guard rail beyond it at 1½ w. The clearance is the nearest such
+        hit's distance ahead.
+        """
+        d = obs[rays].astype(np.float64) * self.lidar_range
+        hit = d < self.lidar_range - 1e-6
+        lateral = d * self._sin[rays]
+        in_lane = (hit & (lateral >= 0.5 * self.lane_width)
+                   & (lateral <= 1.5 * self.lane_width - 0.4))
+        if not in_lane.any():
+            return math.inf
+        return float(np.min(d[in_lane] * self._cos[rays][in_lane]))
+
+    def act(self, obs):
+        """The expert's action (an int of `highway`'s action set) for one observation."""
+        obs = np.asarray(obs)
+        if obs.shape != (self.n_rays + len(OBSERVATION_EXTRAS),):
+            raise ValueError(f"observation must have shape ({self.n_rays + 6},) for "
+                             f"n_rays={self.n_rays}; got {obs.shape}")
+        left_warning, right_warning, front_warning, forward, forward_speed, own_speed = obs[-6:]
+        gap = forward * self.lidar_range if forward < 1.0 else math.inf
+        speed = own_speed * self.speed_max
+        offset = self.lateral_offset(obs)
+        settled = offset is not None and abs(offset) < 0.3
+        block_distance = 10.0 + self.block_seconds * speed
+        blocked = front_warning or (gap < block_distance and forward_speed < self.cruise_fraction)
+        if settled and blocked:
+            # 1. Pass: the side lane must be safe now (warning off) and better (clearer ahead).
+            if not left_warning and self.side_clearance(obs, self._left) > gap + self.pass_margin:
+                return LEFT
+            if not right_warning and self.side_clearance(obs, self._right) > gap + self.pass_margin:
+                return RIGHT
+        if blocked:
+            # 2. Boxed in (or mid-change behind a car): follow it, slowing down to its speed
+            #    when the front warning is on.
+            if front_warning and own_speed > forward_speed + 0.01:
+                return DECELERATE
+            return KEEP
+        if (settled and not right_warning
+                and self.side_horizon >= min(block_distance, 0.9 * self.lidar_range)
+                and self.side_clearance(obs, self._right) == math.inf):
+            # 3. Keep right when the right lane is safe and seen free as far as a slower car
+            #    would matter. (With few rays the LIDAR does not see that far into the next
+            #    lane: then the expert stays where it is rather than weave back and forth.)
+            return RIGHT
+        # 4. Cruise near the top of the band. (During a lane change this also lets the
+        #    manoeuvre run on: only the opposite direction would stop it.)
+        if own_speed < self.cruise_fraction:
+            return ACCELERATE
+        return KEEP
+
+    __call__ = act
+
+
+def keep_lane(obs):
+    """Baseline: always keep the lane (the cruise control stays at the start speed)."""
+    return KEEP
+
+
+class RandomPolicy:
+    """Baseline: a uniformly random action, from its own seeded generator."""
+
+    def __init__(self, seed=0):
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs):
+        return int(self.rng.integers(len(ACTION_NAMES)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics of an episode
+# ----------------------------------------------------------------------------------------------
+METRICS = ("speed", "lane_changes", "lane_change_decisions", "lane_change_reward", "overtakes",
+           "violations", "collision", "return", "length", "distance")
+
+
+def episode_metrics(infos, rewards):
+    """Per-episode metrics from the episode's step infos and rewards.
+
+    speed is the mean speed in km/h (distance over time); lane_change_reward the sum of the
+    lane-change reward terms (the paper's "rewards of lane changes"); return the env return.
+    """
+    last = infos[-1]
+    return dict(
+        speed=last["distance"] / max(last["time"], 1e-9) * 3.6,
+        lane_changes=last["lane_changes"],
+        lane_change_decisions=last["lane_change_decisions"],
+        lane_change_reward=float(sum(i["reward_lane_change"] for i in infos)),
+        overtakes=last["overtakes"],
+        violations=last["violations"],
+        collision=float(last["collision"]),
+        distance=last["distance"],
+        **{"return": float(sum(rewards)), "length": len(rewards)},
+    )
+
+
+def run_episode(env, policy, seed):
+    """One episode of ``policy`` (a callable obs → action). Returns (obs, actions, metrics)."""
+    obs, _ = env.reset(seed=seed)
+    observations, actions, infos, rewards = [], [], [], []
+    done = False
+    while not done:
+        action = int(policy(obs))
+        observations.append(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        rewards.append(reward)
+        done = terminated or truncated
+    return np.array(observations, dtype=np.float32), np.array(actions, dtype=np.int64), \
+        episode_metrics(infos, rewards)
+
+
+# ----------------------------------------------------------------------------------------------
+# Demonstrations
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Demonstrations:
+    """Recorded episodes, concatenated, like a list of imitation's trajectories.
+
+    Episode e holds rows ``starts[e]:starts[e] + lengths[e]`` of `observations` (the states the
+    policy acted on, not the final one) and `actions`.
+
+    Fields:
+        observations: (T, obs_dim) float32 in [0, 1].
+        actions: (T,) int64 in the highway's action set.
+        lengths: (E,) int64 episode lengths, each >= 1, summing to T.
+        seeds: (E,) int64 env seed of each episode.
+        collided: (E,) bool, True where the episode ended by collision (else by the limit).
+        metrics: dict name → (E,) float64 per-episode metrics (see `METRICS`).
+        meta: dict, JSON-able: env config, observation layout, action names, version.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    lengths: np.ndarray
+    seeds: np.ndarray
+    collided: np.ndarray
+    metrics: dict
+    meta: dict
+
+    @property
+    def starts(self):
+        return np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+
+    def episodes(self):
+        """Yield (observations, actions) for each episode."""
+        for start, length in zip(self.starts, self.lengths):
+            yield self.observations[start:start + length], self.actions[start:start + length]
+
+    def __len__(self):
+        return len(self.lengths)
+
+
+def record(env, policy, episodes, seed, progress=None):
+    """Roll ``policy`` out for ``episodes`` episodes; episode i uses env seed ``seed + i``.
+
+    ``policy`` is a callable obs → action (an `Expert`, `keep_lane`, ...). ``progress``, if
+    given, is called after each episode with (index, metrics). Returns `Demonstrations`.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be a whole number >= 1, got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
+    all_obs, all_actions, per_episode = [], [], []
+    for i in range(episodes):
+        obs, actions, metrics = run_episode(env, policy, int(seed) + i)
+        all_obs.append(obs)
+        all_actions.append(actions)
+        per_episode.append(metrics)
+        if progress is not None:
+            progress(i, metrics)
+    return Demonstrations(
+        observations=np.concatenate(all_obs),
+        actions=np.concatenate(all_actions),
+        lengths=np.array([len(a) for a in all_actions], dtype=np.int64),
+        seeds=np.arange(int(seed), int(seed) + episodes, dtype=np.int64),
+        collided=np.array([m["collision"] > 0 for m in per_episode]),
+        metrics={k: np.array([m[k] for m in per_episode], dtype=np.float64) for k in METRICS},
+        meta=dict(format=DEMOS_FORMAT, version=VERSION, env_config=_jsonable(env.config),
+                  observation_layout=[f"lidar_{k}" for k in range(env.lidar.n_rays)]
+                  + list(OBSERVATION_EXTRAS),
+                  action_names=list(ACTION_NAMES),
+                  policy=getattr(policy, "__name__", type(policy).__name__)),
+    )
+
+
+def _jsonable(config):
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}
+
+
+def _arrays_digest(arrays):
+    """SHA-256 over every array's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _demo_arrays(demos):
+    arrays = dict(observations=demos.observations, actions=demos.actions, lengths=demos.lengths,
+                  seeds=demos.seeds, collided=demos.collided)
+    arrays.update({f"metric_{k}": v for k, v in demos.metrics.items()})
+    return arrays
+
+
+def save(path, demos):
+    """Write ``demos`` to ``path`` (.npz) atomically: a temp file in the same folder, then a
+    rename, so a crash never leaves half a file under the name."""
+    path = os.fspath(path)
+    arrays = _demo_arrays(demos)
+    meta = dict(demos.meta, digest=_arrays_digest(arrays))
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".demos-", suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+_DTYPES = dict(observations="f", actions="iu", lengths="iu", seeds="iu", collided="b")
+
+
+def load(path, env=None):
+    """Read demonstrations written by `save`; every problem raises ValueError naming it.
+
+    With ``env`` given, the observation size must match that env's.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"demonstrations file {path!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            raw = {k: f[k] for k in f.files}
+    except Exception as e:  # not a zip, truncated, a member that needs pickle, ...
+        raise ValueError(f"{path!r} is not a readable demonstrations .npz ({type(e).__name__}: "
+                         f"{e})") from None
+    required = ["meta", *_DTYPES, *(f"metric_{k}" for k in METRICS)]
+    missing = [k for k in required if k not in raw]
+    if missing:
+        raise ValueError(f"{path!r} is missing keys {missing}")
+    try:
+        meta = json.loads(str(raw.pop("meta")))
+    except json.JSONDecodeError:
+        raise ValueError(f"{path!r}: metadata is not valid JSON") from None
+    if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT:
+        raise ValueError(f"{path!r}: not a {DEMOS_FORMAT} file (format "
+                         f"{meta.get('format') if isinstance(meta, dict) else None!r})")
+    for key, kinds in _DTYPES.items():
+        if raw[key].dtype.kind not in kinds:
+            raise ValueError(f"{path!r}: {key} has dtype {raw[key].dtype}, expected "
+                             f"{'float' if kinds == 'f' else 'bool' if kinds == 'b' else 'int'}")
+    if meta.get("digest") != _arrays_digest(raw):
+        raise ValueError(f"{path!r}: arrays do not match their recorded SHA-256 digest "
+                         "(the file is corrupted or was edited)")
+    obs, actions, lengths = raw["observations"], raw["actions"], raw["lengths"]
+    layout = meta.get("observation_layout", [])
+    if obs.ndim != 2 or obs.shape[1] != len(layout):
+        raise ValueError(f"{path!r}: observations have shape {obs.shape}, expected "
+                         f"(T, {len(layout)}) from the recorded layout")
+    if actions.shape != (len(obs),):
+        raise ValueError(f"{path!r}: actions have shape {actions.shape}, expected ({len(obs)},)")
+    if not np.all(np.isfinite(obs)):
+        raise ValueError(f"{path!r}: observations contain NaN or inf")
+    if obs.size and (obs.min() < 0.0 or obs.max() > 1.0):
+        raise ValueError(f"{path!r}: observations outside [0, 1] "
+                         f"(min {obs.min():g}, max {obs.max():g})")
+    if actions.size and (actions.min() < 0 or actions.max() >= len(ACTION_NAMES)):
+        raise ValueError(f"{path!r}: actions outside 0..{len(ACTION_NAMES) - 1}")
+    n_episodes = len(lengths)
+    if lengths.ndim != 1 or n_episodes == 0 or np.any(lengths < 1) or lengths.sum() != len(obs):
+        raise ValueError(f"{path!r}: episode lengths {lengths.tolist()[:5]}... do not add up to "
+                         f"the {len(obs)} observations (each must be >= 1)")
+    per_episode = ["seeds", "collided", *(f"metric_{k}" for k in METRICS)]
+    for key in per_episode:
+        if raw[key].shape != (n_episodes,):
+            raise ValueError(f"{path!r}: {key} has shape {raw[key].shape}, expected "
+                             f"({n_episodes},) (one per episode)")
+    if env is not None and obs.shape[1] != env.observation_space.shape[0]:
+        raise ValueError(f"{path!r}: observations have {obs.shape[1]} values but the env in use "
+                         f"produces {env.observation_space.shape[0]} (n_rays + 6); record new "
+                         "demonstrations for this env")
+    return Demonstrations(
+        observations=obs.astype(np.float32), actions=actions.astype(np.int64),
+        lengths=lengths.astype(np.int64), seeds=raw["seeds"].astype(np.int64),
+        collided=raw["collided"].astype(bool),
+        metrics={k: raw[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta=meta)
+
+
+# ----------------------------------------------------------------------------------------------
+# Comparison table and command line
+# ----------------------------------------------------------------------------------------------
+TABLE_METRICS = (("speed", "mean speed km/h"), ("lane_changes", "lane changes"),
+                 ("overtakes", "overtakes"), ("violations", "violations"),
+                 ("collision", "collisions /100 ep"), ("return", "env return"))
+
+
+def summarize(metrics):
+    """{name: (mean, std)} over episodes; collisions as a rate per 100 episodes."""
+    out = {}
+    for key, _ in TABLE_METRICS:
+        values = np.asarray(metrics[key], dtype=np.float64)
+        if key == "collision":
+            values = 100.0 * values
+        out[key] = (float(values.mean()), float(values.std()))
+    return out
+
+
+def format_table(rows):
+    """rows: list of (name, summarize(...) dict) → a text table with mean ± std cells."""
+    header = f"{'policy':14s}" + "".join(f"{label:>22s}" for _, label in TABLE_METRICS)
+    lines = [header]
+    for name, summary in rows:
+        cells = "".join(f"{summary[k][0]:>13.2f} ± {summary[k][1]:<6.2f}" for k, _ in TABLE_METRICS)
+        lines.append(f"{name:14s}{cells}")
+    return "\n".join(lines)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit code 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def main(argv=None):
+    parser = _Parser(prog="expert.py", description="Record, watch or measure the expert.")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes to record")
+    parser.add_argument("--out", default="demos.npz", help="where to write the demonstrations")
+    parser.add_argument("--seed", type=int, default=0, help="episode i uses env seed SEED + i")
+    parser.add_argument("--watch", action="store_true", help="show the expert driving instead")
+    parser.add_argument("--fps", type=float, default=8.0, help="frames a second for --watch")
+    parser.add_argument("--compare", type=int, metavar="N",
+                        help="measure expert, keep-lane and random over N episodes")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.compare is not None and args.compare < 1:
+        parser.error(f"--compare must be >= 1, got {args.compare}")
+    if args.fps < 0:
+        parser.error(f"--fps must be >= 0, got {args.fps}")
+
+    if args.watch:
+        env = Highway(render_mode="ansi")
+        expert = Expert.for_env(env)
+        obs, info = env.reset(seed=args.seed)
+        done = False
+        while not done:
+            action = expert(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            clear = "\x1b[H\x1b[2J" if args.fps and sys.stdout.isatty() else "\n"
+            print(f"{clear}{env.render()}\nexpert: {ACTION_NAMES[action]}", flush=True)
+            if args.fps:
+                time.sleep(1.0 / args.fps)
+        return 0
+
+    if args.compare is not None:
+        env = Highway()
+        rows = []
+        for name, policy in (("expert", Expert.for_env(env)), ("keep lane", keep_lane),
+                             ("random", RandomPolicy(args.seed))):
+            demos = record(env, policy, args.compare, args.seed)
+            rows.append((name, summarize(demos.metrics)))
+        print(f"{args.compare} episodes each, env seeds {args.seed}..{args.seed + args.compare - 1}"
+              f", default highway ({env.config['episode_seconds']:g} s episodes)")
+        print(format_table(rows))
+        return 0
+
+    folder = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        parser.error(f"cannot write --out {args.out!r}: folder {folder!r} is missing or "
+                     "not writable")
+    if os.path.isdir(args.out):
+        parser.error(f"--out {args.out!r} is a folder; give a file name such as demos.npz")
+    env = Highway()
+    expert = Expert.for_env(env)
+    start = time.perf_counter()
+
+    def progress(i, m):
+        print(f"episode {i + 1:3d}/{args.episodes}  seed {args.seed + i}  steps {m['length']:3d}"
+              f"  speed {m['speed']:5.1f} km/h  lane changes {m['lane_changes']:2d}  "
+              f"overtakes {m['overtakes']:2d}  {'COLLISION' if m['collision'] else 'ok'}",
+              flush=True)
+
+    demos = record(env, expert, args.episodes, args.seed, progress=progress)
+    save(args.out, demos)
+    s = summarize(demos.metrics)
+    print(f"saved {len(demos)} episodes, {len(demos.actions)} (state, action) pairs to "
+          f"{args.out} in {time.perf_counter() - start:.1f} s: mean speed {s['speed'][0]:.1f} "
+          f"km/h, {s['lane_changes'][0]:.1f} lane changes and {s['overtakes'][0]:.1f} overtakes "
+          f"an episode, {s['collision'][0]:.1f} collisions per 100 episodes")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
