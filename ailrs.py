@@ -25,18 +25,23 @@ paper:". Every random draw comes from one np.random.Generator made from one seed
 seed gives the same result, with any number of worker processes.
 """
 
+import argparse
 import dataclasses
 import json
 import multiprocessing
 import os
 import signal
+import sys
 import tempfile
 import time
 import zipfile
 
 import numpy as np
 
-from bc import normalization_scale, normalize
+from bc import fit_bc, normalization_scale, normalize
+# The highway and the expert are used only by the experiment, below the Algorithm 1 banner.
+from expert import Expert, load as load_demos, record, run_episode, save as save_demos
+from highway import ACTION_NAMES, Highway
 
 # D is clipped to [REWARD_EPS, 1 - REWARD_EPS] before the reward -log(1 - D) is taken, so a
 # reward is always finite: between about 1e-6 and -log(1e-6) = 13.8 a step.
@@ -789,6 +794,15 @@ def _check_demos(demos, n_actions, n_features):
     return observations, actions
 
 
+def _info_means(rollouts):
+    """Mean over rollouts of each numeric entry of their last info dict (e.g. the highway's
+    speed and counters), for progress reports; non-numeric entries are left out."""
+    keys = [k for k, v in rollouts[0].last_info.items()
+            if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
+    return {k: float(np.mean([float(r.last_info.get(k, np.nan)) for r in rollouts]))
+            for k in keys}
+
+
 def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
           workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, max_steps=None, callback=None,
           state=None):
@@ -833,7 +847,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         (policy, history): the LinearPolicy(theta_T, mu_T, Sigma_T), and the list of one dict
         per iteration (from the first iteration of the run, including resumed ones) with keys
         iteration, d_expert, d_policy, reward_mean, reward_max, disc_loss, sigma_r,
-        episode_length_mean, env_return_mean, states_seen, theta_norm, seconds.
+        episode_length_mean, env_return_mean, info_mean (the mean of each numeric entry of the
+        rollouts' last info dicts), states_seen, theta_norm, seconds.
 
     Raises:
         ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
@@ -964,6 +979,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
                 "sigma_r": float(np.std(np.concatenate([r_plus[keep], r_minus[keep]]))),
                 "episode_length_mean": float(np.mean([r.length for r in rollouts])),
                 "env_return_mean": float(np.mean([r.env_return for r in rollouts])),
+                "info_mean": _info_means(rollouts),
                 "states_seen": int(stat.count),
                 "theta_norm": float(np.linalg.norm(theta)),
                 "seconds": time.perf_counter() - started,
@@ -984,12 +1000,499 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     return LinearPolicy(theta, *_mu_sigma(stat)), history
 
 
-# ===== end of Algorithm 1; the experiment (CLI) follows =====
+# =============================================================================================
+# ===== end of Algorithm 1; the experiment (`python ailrs.py`) follows =========================
+# =============================================================================================
+#
+# Everything below is the paper's experiment on our highway: record (or reuse) the expert's
+# demonstrations, train AILRS, fit the BC baseline, evaluate Expert, AILRS and BC on held-out
+# episodes, and print the comparison. It is the only part of this file that knows the highway.
+
+# Env seeds. train() draws its rollouts' seeds from [0, 2**31 - 1); demonstrations and evaluation
+# use seeds at and above 2**31, so the three sets are disjoint by construction.
+DEMO_SEED_BASE = 2**31
+EVAL_SEED_BASE = 2**31 + 10**6
+
+
+@dataclasses.dataclass
+class Config:
+    """The experiment's settings; every field is a command-line flag (--n-directions, ...)."""
+
+    iters: int = 200
+    """Max Iteration: the number of AILRS iterations."""
+    n_directions: int = 16
+    """N: random directions sampled per iteration (2N rollouts)."""
+    top_k: int = 8
+    """K: number of best directions used in the update of theta."""
+    step_size: float = 0.05
+    """alpha: the ARS step size."""
+    noise: float = 0.05
+    """nu: scale of the exploration noise, theta +- nu delta."""
+    disc_steps: int = 10
+    """Gradient steps on the discriminator phi per iteration."""
+    disc_lr: float = 0.5
+    """Step size of the discriminator's gradient descent."""
+    disc_l2: float = 0.0
+    """L2 weight on the discriminator's weights."""
+    seed: int = 0
+    """The one seed of training (directions and training episodes)."""
+    workers: int = 0
+    """Processes for the 2N rollouts; 0 means all cores. Results do not depend on it."""
+    demo_episodes: int = 20
+    """Expert episodes recorded as demonstrations (env seeds 2**31 + i)."""
+    eval_episodes: int = 20
+    """Held-out evaluation episodes per policy (env seeds 2**31 + 10**6 + i)."""
+    bc_steps: int = 2000
+    """Gradient steps of the behaviour-cloning fit."""
+    n_rays: int = 32
+    """LIDAR rays of the highway (the paper's simulator: 360)."""
+    episode_seconds: float = 40.0
+    """Episode length in seconds (decisions at 2 Hz)."""
+    vehicles: int = 12
+    """Other vehicles on the highway."""
+
+
+def env_config(config):
+    """The highway keywords a Config sets."""
+    return dict(n_rays=config.n_rays, episode_seconds=config.episode_seconds,
+                vehicles=config.vehicles)
+
+
+class _Maker:
+    """A picklable zero-argument env maker (for worker processes)."""
+
+    def __init__(self, kwargs):
+        self.kwargs = dict(kwargs)
+
+    def __call__(self):
+        return Highway(**self.kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation: the paper's comparison
+# ---------------------------------------------------------------------------------------------
+
+RESULT_METRICS = ("speed", "lane_changes", "lane_changes_normalized", "lane_change_reward",
+                  "overtakes", "collisions_per_100", "return", "agreement")
+
+
+def evaluate(env, policy, expert, episodes, *, act=None):
+    """Run ``policy`` on the held-out seeds; per-episode metrics plus agreement with the expert.
+
+    Agreement is the share of the policy's own visited states where the expert would have
+    chosen the same action. ``act`` maps an observation to an action (default: policy.act).
+    """
+    act = act or (lambda obs: policy.act(np.asarray(obs, dtype=np.float64)))
+    rows = []
+    for i in range(episodes):
+        observations, actions, metrics = run_episode(env, act, EVAL_SEED_BASE + i)
+        expert_actions = np.array([expert(obs) for obs in observations])
+        metrics["agreement"] = float(np.mean(expert_actions == actions))
+        rows.append(metrics)
+    return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in rows[0]}
+
+
+def summarize_results(per_policy):
+    """{policy: {metric: {"mean", "std"}}}, lane changes also normalised by the expert's mean."""
+    expert_lane_changes = float(np.mean(per_policy["expert"]["lane_changes"]))
+    out = {}
+    for name, m in per_policy.items():
+        values = {
+            "speed": m["speed"],
+            "lane_changes": m["lane_changes"],
+            "lane_changes_normalized": m["lane_changes"] / max(expert_lane_changes, 1e-9),
+            "lane_change_reward": m["lane_change_reward"],
+            "overtakes": m["overtakes"],
+            "collisions_per_100": 100.0 * m["collision"],
+            "return": m["return"],
+            "agreement": m["agreement"],
+        }
+        out[name] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))}
+                     for k, v in values.items()}
+    return out
+
+
+def format_results(results):
+    """The comparison as a text table and text bar charts of the paper's two figures."""
+    labels = {"speed": "speed km/h", "lane_changes": "lane changes",
+              "lane_changes_normalized": "lane ch. / expert", "lane_change_reward": "lane-ch. reward",
+              "overtakes": "overtakes", "collisions_per_100": "collisions/100",
+              "return": "env return", "agreement": "agreement"}
+    lines = [f"{'':8s}" + "".join(f"{labels[k]:>19s}" for k in RESULT_METRICS)]
+    for name, r in results.items():
+        lines.append(f"{name:8s}" + "".join(
+            f"{r[k]['mean']:>11.2f} ± {r[k]['std']:<5.2f}" for k in RESULT_METRICS))
+    for key, title in (("lane_changes_normalized", "Normalized number of lane changes (paper Fig. 2)"),
+                       ("lane_change_reward", "Rewards of lane changes (paper Fig. 3)")):
+        lines += ["", title]
+        top = max(abs(r[key]["mean"]) for r in results.values()) or 1.0
+        for name, r in results.items():
+            value = r[key]["mean"]
+            lines.append(f"  {name:7s} {'#' * int(round(30 * abs(value) / top)):30s} {value:7.2f}")
+    return "\n".join(lines)
+
+
+def plot_results(results, history, folder):
+    """PNG figures (the paper's two figures and the learning curve), if matplotlib is there."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    written = []
+    names = list(results)
+    for key, title, fname in (
+            ("lane_changes_normalized", "Normalized number of lane changes", "lane_changes.png"),
+            ("lane_change_reward", "Rewards of lane changes", "lane_change_reward.png")):
+        fig, ax = plt.subplots(figsize=(4, 3))
+        ax.bar(names, [results[n][key]["mean"] for n in names],
+               yerr=[results[n][key]["std"] for n in names], capsize=4)
+        ax.set_title(title)
+        fig.tight_layout()
+        fig.savefig(os.path.join(folder, fname), dpi=100)
+        plt.close(fig)
+        written.append(fname)
+    if history:
+        fig, axes = plt.subplots(1, 3, figsize=(11, 3))
+        it = [r["iteration"] for r in history]
+        axes[0].plot(it, [r["reward_mean"] for r in history])
+        axes[0].set_title("mean discriminator return")
+        axes[1].plot(it, [r["d_expert"] for r in history], label="expert")
+        axes[1].plot(it, [r["d_policy"] for r in history], label="policy")
+        axes[1].set_title("mean D")
+        axes[1].legend()
+        axes[2].plot(it, [r["info_mean"].get("speed", np.nan) for r in history])
+        axes[2].set_title("rollout speed km/h")
+        for ax in axes:
+            ax.set_xlabel("iteration")
+        fig.tight_layout()
+        fig.savefig(os.path.join(folder, "learning_curve.png"), dpi=100)
+        plt.close(fig)
+        written.append("learning_curve.png")
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# Run folder: config.json, demos.npz, state.npz (checkpoint), progress.csv, policy.npz,
+# results.json; every file written atomically
+# ---------------------------------------------------------------------------------------------
+
+def _write_atomic(path, text):
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def save_policy(path, policy, config):
+    """policy.npz: theta, mu, sigma and the run's config (as JSON text), written atomically."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, theta=policy.theta, mu=policy.mu, sigma=policy.sigma,
+                     config=_json_array(dataclasses.asdict(config)))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_policy(path):
+    """(LinearPolicy, config dict) from policy.npz; ValueError naming what is wrong."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            missing = [k for k in ("theta", "mu", "sigma", "config") if k not in f.files]
+            if missing:
+                raise ValueError(f"missing key(s) {missing}")
+            theta, mu, sigma = f["theta"], f["mu"], f["sigma"]
+            config = json.loads(f["config"].tobytes().decode("utf-8"))
+        return LinearPolicy(theta, mu, sigma), config
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such policy file") from None
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path}: not a valid policy file: {error}") from None
+
+
+def _read_config(folder):
+    path = os.path.join(folder, "config.json")
+    try:
+        with open(path) as f:
+            fields = json.load(f)
+        return Config(**fields)
+    except FileNotFoundError:
+        raise ValueError(f"{folder}: no config.json; is this a run folder?") from None
+    except (json.JSONDecodeError, TypeError) as error:
+        raise ValueError(f"{path}: not a valid run config: {error}") from None
+
+
+PROGRESS_COLUMNS = ("iteration", "d_expert", "d_policy", "reward_mean", "reward_max",
+                    "disc_loss", "sigma_r", "episode_length_mean", "env_return_mean", "speed",
+                    "lane_changes", "collision", "seconds")
+
+
+def _progress_row(record):
+    info = record["info_mean"]
+    values = [record.get(k, info.get(k, float("nan"))) for k in PROGRESS_COLUMNS]
+    return ",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in values)
+
+
+def _progress_line(record, iters, elapsed):
+    """One printed line per iteration."""
+    info = record["info_mean"]
+    done = record["iteration"] + 1
+    eta = elapsed / done * (iters - done) if done else 0.0
+    return (f"iter {done:4d}/{iters}  D(expert) {record['d_expert']:.2f}  "
+            f"D(policy) {record['d_policy']:.2f}  reward {record['reward_mean']:7.2f}  "
+            f"speed {info.get('speed', float('nan')):5.1f} km/h  "
+            f"lane changes {info.get('lane_changes', float('nan')):4.1f}  "
+            f"collisions {100 * info.get('collision', float('nan')):3.0f}%  "
+            f"{elapsed:6.1f} s  ETA {eta:5.0f} s")
+
+
+# ---------------------------------------------------------------------------------------------
+# The experiment
+# ---------------------------------------------------------------------------------------------
+
+def _demonstrations(config, folder, demos_path, env):
+    """Load --demos PATH, or the run folder's demos.npz, or record new ones there."""
+    if demos_path is None and os.path.exists(os.path.join(folder, "demos.npz")):
+        demos_path = os.path.join(folder, "demos.npz")
+    if demos_path is not None:
+        demos = load_demos(demos_path, env=env)
+        print(f"demonstrations: {len(demos)} episodes, {len(demos.actions)} pairs from {demos_path}")
+        return demos
+    started = time.perf_counter()
+    demos = record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
+    save_demos(os.path.join(folder, "demos.npz"), demos)
+    print(f"demonstrations: recorded {len(demos)} expert episodes, {len(demos.actions)} pairs, "
+          f"in {time.perf_counter() - started:.1f} s")
+    return demos
+
+
+def run_evaluation(config, folder, policy, demos, history):
+    """Fit BC, evaluate Expert, AILRS and BC, print and save the comparison."""
+    env = Highway(**env_config(config))
+    expert = Expert.for_env(env)
+    bc_policy = LinearPolicy(*fit_bc(demos.observations, demos.actions, env.action_space.n,
+                                     steps=config.bc_steps))
+    started = time.perf_counter()
+    per_policy = {
+        "expert": evaluate(env, None, expert, config.eval_episodes, act=expert),
+        "ailrs": evaluate(env, policy, expert, config.eval_episodes),
+        "bc": evaluate(env, bc_policy, expert, config.eval_episodes),
+    }
+    results = summarize_results(per_policy)
+    print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy "
+          f"({time.perf_counter() - started:.1f} s), mean ± std over episodes\n")
+    print(format_results(results))
+    _write_atomic(os.path.join(folder, "results.json"), json.dumps(results, indent=2) + "\n")
+    figures = plot_results(results, history, folder)
+    print(f"\nwrote {os.path.join(folder, 'results.json')}"
+          + (f" and {', '.join(figures)}" if figures else ""))
+    return results
+
+
+def run_training(config, folder, demos, state=None):
+    """Train AILRS with a checkpoint and a progress line per iteration; returns (policy,
+    history, interrupted)."""
+    workers = config.workers or os.cpu_count() or 1
+    progress_path = os.path.join(folder, "progress.csv")
+    if state is None:
+        _write_atomic(progress_path, ",".join(PROGRESS_COLUMNS) + "\n")
+    last = {"state": state}
+    started = time.perf_counter()
+
+    def checkpoint(snapshot, record):
+        save_state(os.path.join(folder, "state.npz"), snapshot)
+        with open(progress_path, "a") as f:
+            f.write(_progress_row(record) + "\n")
+        last["state"] = snapshot
+        print(_progress_line(record, config.iters, time.perf_counter() - started), flush=True)
+
+    try:
+        policy, history = train(
+            _Maker(env_config(config)), demos, iters=config.iters,
+            n_directions=config.n_directions, top_k=config.top_k, step_size=config.step_size,
+            noise=config.noise, seed=config.seed, workers=workers, disc_steps=config.disc_steps,
+            disc_lr=config.disc_lr, disc_l2=config.disc_l2, callback=checkpoint, state=state)
+        interrupted = False
+    except KeyboardInterrupt:
+        interrupted = True
+        snapshot = last["state"]
+        if snapshot is None:
+            n = Highway(**env_config(config)).observation_space.shape[0]
+            policy, history = LinearPolicy.initial(5, n), []
+        else:
+            policy, history = snapshot.policy(), snapshot.history
+        done = 0 if snapshot is None else snapshot.iteration
+        print(f"\ninterrupted after {done} of {config.iters} iterations; the checkpoint is "
+              f"{os.path.join(folder, 'state.npz')}; continue with: python ailrs.py --resume "
+              f"{folder}", flush=True)
+    save_policy(os.path.join(folder, "policy.npz"), policy, config)
+    return policy, history, interrupted
+
+
+def experiment(config, folder, demos_path=None, resume=False):
+    """The whole of `python ailrs.py`: demonstrations, AILRS, BC, evaluation."""
+    os.makedirs(folder, exist_ok=True)
+    state = None
+    if resume:
+        state_path = os.path.join(folder, "state.npz")
+        if os.path.exists(state_path):
+            state = load_state(state_path)
+    _write_atomic(os.path.join(folder, "config.json"),
+                  json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    print(f"run folder {folder}")
+    env = Highway(**env_config(config))
+    demos = _demonstrations(config, folder, demos_path, env)
+    if state is not None:
+        print(f"resuming at iteration {state.iteration} of {config.iters}")
+    policy, history, interrupted = run_training(config, folder, demos, state)
+    run_evaluation(config, folder, policy, demos, history)
+    return 130 if interrupted else 0
+
+
+def watch(folder, fps):
+    config = _read_config(folder)
+    policy, _ = load_policy(os.path.join(folder, "policy.npz"))
+    env = Highway(render_mode="ansi", **env_config(config))
+    if policy.n_features != env.observation_space.shape[0]:
+        raise ValueError(f"{folder}: the policy expects {policy.n_features} inputs, the env "
+                         f"gives {env.observation_space.shape[0]}")
+    obs, _ = env.reset(seed=EVAL_SEED_BASE)
+    done = False
+    while not done:
+        action = policy.act(np.asarray(obs, dtype=np.float64))
+        obs, _, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+        clear = "\x1b[H\x1b[2J" if fps and sys.stdout.isatty() else "\n"
+        print(f"{clear}{env.render()}\nailrs: {ACTION_NAMES[action]}", flush=True)
+        if fps:
+            time.sleep(1.0 / fps)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+
+def _field_doc(name):
+    """The one-line docstring under a Config field (read from this file's source)."""
+    return _CONFIG_DOCS.get(name, "")
+
+
+_CONFIG_DOCS = {
+    "iters": "Max Iteration: AILRS iterations", "n_directions": "N: directions per iteration "
+    "(2N rollouts)", "top_k": "K: best directions used in the update (1 <= K <= N)",
+    "step_size": "alpha: ARS step size", "noise": "nu: exploration noise scale",
+    "disc_steps": "gradient steps on the discriminator phi per iteration",
+    "disc_lr": "step size of the discriminator's gradient descent",
+    "disc_l2": "L2 weight on the discriminator's weights", "seed": "the one training seed",
+    "workers": "rollout processes; 0 = all cores (results do not depend on it)",
+    "demo_episodes": "expert episodes recorded as demonstrations",
+    "eval_episodes": "held-out evaluation episodes per policy",
+    "bc_steps": "gradient steps of the behaviour-cloning fit",
+    "n_rays": "LIDAR rays (the paper's simulator: 360)",
+    "episode_seconds": "episode length in seconds", "vehicles": "other vehicles on the highway",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit code 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _parser():
+    parser = _Parser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
+                     "demonstrations, training, BC baseline, the paper's comparison.")
+    defaults = Config()
+    for field in dataclasses.fields(Config):
+        default = getattr(defaults, field.name)
+        parser.add_argument("--" + field.name.replace("_", "-"), type=type(default),
+                            default=None, metavar=field.name.upper(),
+                            help=f"{_field_doc(field.name)} (default {default})")
+    parser.add_argument("--demos", metavar="PATH", help="reuse these demonstrations (.npz)")
+    parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<time>-seed<seed>)")
+    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    parser.add_argument("--eval", metavar="DIR", help="re-evaluate the saved policy in DIR")
+    parser.add_argument("--watch", metavar="DIR", help="watch the saved policy in DIR drive")
+    parser.add_argument("--fps", type=float, default=8.0, help="frames a second for --watch")
+    return parser
+
+
+def _validate(config):
+    """ValueError naming the first bad setting."""
+    checks = [("iters", config.iters >= 1, ">= 1"), ("n_directions", config.n_directions >= 1, ">= 1"),
+              ("top_k", 1 <= config.top_k <= config.n_directions, "in [1, n_directions]"),
+              ("step_size", np.isfinite(config.step_size) and config.step_size > 0, "> 0"),
+              ("noise", np.isfinite(config.noise) and config.noise > 0, "> 0"),
+              ("disc_steps", config.disc_steps >= 0, ">= 0"),
+              ("disc_lr", np.isfinite(config.disc_lr) and config.disc_lr > 0, "> 0"),
+              ("disc_l2", np.isfinite(config.disc_l2) and config.disc_l2 >= 0, ">= 0"),
+              ("seed", config.seed >= 0, ">= 0"), ("workers", config.workers >= 0, ">= 0"),
+              ("demo_episodes", config.demo_episodes >= 1, ">= 1"),
+              ("eval_episodes", config.eval_episodes >= 1, ">= 1"),
+              ("bc_steps", config.bc_steps >= 0, ">= 0"), ("n_rays", config.n_rays >= 1, ">= 1"),
+              ("episode_seconds", np.isfinite(config.episode_seconds)
+               and config.episode_seconds > 0, "> 0"),
+              ("vehicles", config.vehicles >= 0, ">= 0")]
+    for name, ok, allowed in checks:
+        if not ok:
+            raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got "
+                             f"{getattr(config, name)}")
+    Highway(**env_config(config))  # an impossible highway raises its own ValueError
 
 
 def main(argv=None):
-    """The experiment's command line (not written yet)."""
-    raise NotImplementedError("the experiment (CLI) is not written yet")
+    parser = _parser()
+    args = parser.parse_args(argv)
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
+             if getattr(args, f.name) is not None}
+    modes = [m for m in ("resume", "eval", "watch") if getattr(args, m)]
+    try:
+        if len(modes) > 1:
+            raise ValueError(f"use one of --resume, --eval, --watch, not {len(modes)}")
+        if args.watch:
+            return watch(args.watch, args.fps)
+        if args.eval:
+            config = _read_config(args.eval)
+            policy, _ = load_policy(os.path.join(args.eval, "policy.npz"))
+            demos = load_demos(os.path.join(args.eval, "demos.npz"),
+                               env=Highway(**env_config(config)))
+            if policy.n_features != demos.observations.shape[1]:
+                raise ValueError(f"{args.eval}: policy and demonstrations disagree in size")
+            run_evaluation(config, args.eval, policy, demos, history=[])
+            return 0
+        if args.resume:
+            config = _read_config(args.resume)
+            # The run's hyperparameters are kept; only how long and on how many cores may change.
+            changed = sorted(set(given) - {"iters", "workers"})
+            if changed:
+                raise ValueError(f"--resume keeps the run's settings; cannot change {changed}")
+            config = dataclasses.replace(config, **given)
+            folder = args.resume
+        else:
+            config = Config(**given)
+            folder = args.out or os.path.join(
+                "runs", time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.seed}")
+            if os.path.exists(os.path.join(folder, "state.npz")):
+                raise ValueError(f"{folder} already holds a run; use --resume {folder} or "
+                                 "another --out")
+        _validate(config)
+        if args.demos is not None and not os.path.isfile(args.demos):
+            raise ValueError(f"--demos {args.demos!r}: no such file")
+        return experiment(config, folder, demos_path=args.demos, resume=bool(args.resume))
+    except ValueError as error:
+        parser.exit(2, f"ailrs.py: error: {error}\n")
 
 
 if __name__ == "__main__":

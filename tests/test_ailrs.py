@@ -297,7 +297,8 @@ def test_train_imitates_the_expert(demos):
     assert len(history) == 40 and HISTORY_KEYS <= set(history[0])
     assert [record["iteration"] for record in history] == list(range(40))
     for record in history:
-        assert all(np.isfinite(value) for value in record.values())
+        assert all(np.isfinite(value) for key, value in record.items() if key != "info_mean")
+        assert all(np.isfinite(value) for value in record["info_mean"].values())
     # The running statistic saw every state of the 2N training rollouts of every iteration.
     assert history[-1]["states_seen"] == 40 * 32 * 20
 

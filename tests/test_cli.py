@@ -1,0 +1,182 @@
+"""`python ailrs.py` end to end on a tiny budget: run folder, resume, Ctrl-C, workers, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ailrs
+from expert import Expert, record, save
+from highway import Highway
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-episodes", "2",
+        "--episode-seconds", "4", "--vehicles", "6", "--n-rays", "8", "--bc-steps", "50"]
+
+
+def run(*args, timeout=120):
+    return subprocess.run([sys.executable, "ailrs.py", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def theta_of(folder):
+    with np.load(Path(folder) / "policy.npz", allow_pickle=False) as f:
+        return f["theta"].copy()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("runs") / "tiny"
+    r = run("--iters", "3", "--workers", "1", "--out", str(folder), *TINY)
+    assert r.returncode == 0, r.stderr
+    return folder, r.stdout
+
+
+def test_run_folder_and_results(tiny_run):
+    folder, stdout = tiny_run
+    for name in ("config.json", "progress.csv", "policy.npz", "results.json", "demos.npz",
+                 "state.npz"):
+        assert (folder / name).is_file(), name
+    assert stdout.count("iter ") == 3 and "ETA" in stdout and "D(expert)" in stdout
+    assert "Normalized number of lane changes" in stdout and "Rewards of lane changes" in stdout
+    results = json.loads((folder / "results.json").read_text())
+    assert set(results) == {"expert", "ailrs", "bc"}
+    for name in results:
+        assert set(results[name]) == set(ailrs.RESULT_METRICS)
+        for metric in results[name].values():
+            assert set(metric) == {"mean", "std"} and np.isfinite(metric["mean"])
+    assert results["expert"]["agreement"]["mean"] == 1.0
+    lines = (folder / "progress.csv").read_text().splitlines()
+    assert lines[0].startswith("iteration,") and len(lines) == 4
+    config = json.loads((folder / "config.json").read_text())
+    assert config["iters"] == 3 and config["n_directions"] == 2
+
+
+def test_lane_changes_are_normalised_by_the_experts():
+    per_policy = {"expert": {"lane_changes": np.array([4.0, 6.0]), "speed": np.zeros(2),
+                             "lane_change_reward": np.zeros(2), "overtakes": np.zeros(2),
+                             "collision": np.array([0.0, 1.0]), "return": np.zeros(2),
+                             "agreement": np.ones(2)}}
+    per_policy["ailrs"] = dict(per_policy["expert"], lane_changes=np.array([10.0, 0.0]))
+    results = ailrs.summarize_results(per_policy)
+    assert results["ailrs"]["lane_changes_normalized"]["mean"] == pytest.approx(1.0)
+    assert results["ailrs"]["lane_changes_normalized"]["std"] == pytest.approx(5.0 / 5.0)
+    assert results["expert"]["collisions_per_100"]["mean"] == 50.0
+
+
+def test_resume_equals_uninterrupted(tiny_run, tmp_path):
+    folder, _ = tiny_run
+    part = tmp_path / "part"
+    r = run("--iters", "1", "--workers", "1", "--out", str(part), *TINY)
+    assert r.returncode == 0, r.stderr
+    r = run("--resume", str(part), "--iters", "3")
+    assert r.returncode == 0, r.stderr
+    assert "resuming at iteration 1 of 3" in r.stdout
+    np.testing.assert_array_equal(theta_of(part), theta_of(folder))
+    assert json.loads((part / "results.json").read_text()) == \
+        json.loads((folder / "results.json").read_text())
+
+
+def test_workers_2_equals_workers_1(tiny_run, tmp_path):
+    folder, _ = tiny_run
+    other = tmp_path / "two"
+    r = run("--iters", "3", "--workers", "2", "--out", str(other), *TINY)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(theta_of(other), theta_of(folder))
+
+
+def test_ctrl_c_keeps_the_checkpoint_and_resumes_identically(tmp_path):
+    folder = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "ailrs.py", "--iters", "2000", "--workers", "2",
+                             "--out", str(folder), *TINY], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    progress = folder / "progress.csv"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        if progress.exists() and len(progress.read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted after" in stdout and "--resume" in stdout
+    assert "Traceback" not in stderr
+    assert "Normalized number of lane changes" in stdout  # the table so far
+    done = ailrs.load_state(folder / "state.npz").iteration
+    assert done >= 3
+    r = run("--resume", str(folder), "--iters", str(done + 1))
+    assert r.returncode == 0, r.stderr
+    straight = tmp_path / "straight"
+    r = run("--iters", str(done + 1), "--workers", "1", "--out", str(straight), *TINY)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(theta_of(folder), theta_of(straight))
+
+
+def test_eval_and_watch_a_saved_run(tiny_run):
+    folder, _ = tiny_run
+    r = run("--eval", str(folder))
+    assert r.returncode == 0, r.stderr
+    assert "agreement" in r.stdout and "ailrs" in r.stdout
+    r = run("--watch", str(folder), "--fps", "0")
+    assert r.returncode == 0, r.stderr
+    assert "ailrs:" in r.stdout
+
+
+def test_reuse_demonstrations(tiny_run, tmp_path):
+    folder, _ = tiny_run
+    r = run("--iters", "1", "--workers", "1", "--out", str(tmp_path / "reuse"),
+            "--demos", str(folder / "demos.npz"), *TINY)
+    assert r.returncode == 0, r.stderr
+    assert "demonstrations: 2 episodes" in r.stdout
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--iters", "0"], "--iters"), (["--iters", "-3"], "--iters"),
+    (["--n-directions", "2", "--top-k", "3"], "--top-k"),
+    (["--step-size", "0"], "--step-size"), (["--step-size", "nan"], "--step-size"),
+    (["--noise", "-0.1"], "--noise"), (["--demos", "/no/such/file.npz"], "no such file"),
+    (["--iters", "ten"], "invalid int"), (["--resume", "/no/such/run"], "config.json"),
+    (["--eval", "/no/such/run"], "config.json"), (["--n-rays", "0"], "--n-rays"),
+])
+def test_bad_arguments_exit_2_with_one_line(args, match):
+    r = run(*args)
+    assert r.returncode == 2, r.stdout
+    assert len(r.stderr.strip().splitlines()) == 1 and match in r.stderr, r.stderr
+
+
+def test_mismatched_demonstrations(tmp_path):
+    env = Highway(n_rays=16, vehicles=4, episode_seconds=2.0)
+    path = tmp_path / "demos16.npz"
+    save(path, record(env, Expert.for_env(env), 1, 0))
+    r = run("--iters", "1", "--out", str(tmp_path / "x"), "--demos", str(path), *TINY)
+    assert r.returncode == 2 and "env in use" in r.stderr
+
+
+def test_corrupt_policy_file(tiny_run, tmp_path):
+    folder, _ = tiny_run
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for name in ("config.json", "demos.npz"):
+        (broken / name).write_bytes((folder / name).read_bytes())
+    (broken / "policy.npz").write_bytes((folder / "policy.npz").read_bytes()[:100])
+    r = run("--eval", str(broken))
+    assert r.returncode == 2 and "not a valid policy file" in r.stderr
+
+
+def test_a_used_run_folder_is_not_overwritten(tiny_run):
+    folder, _ = tiny_run
+    r = run("--iters", "1", "--out", str(folder), *TINY)
+    assert r.returncode == 2 and "--resume" in r.stderr
+
+
+def test_help_names_every_paper_symbol():
+    r = run("--help")
+    assert r.returncode == 0
+    for text in ("N: directions", "K: best directions", "alpha", "nu:", "Max Iteration"):
+        assert text in r.stdout
