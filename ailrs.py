@@ -26,13 +26,15 @@ seed gives the same result, with any number of worker processes.
 """
 
 import argparse
+import ast
 import dataclasses
+import inspect
 import json
 import multiprocessing
 import os
 import signal
 import sys
-import tempfile
+import textwrap
 import time
 import zipfile
 
@@ -40,7 +42,8 @@ import numpy as np
 
 from bc import fit_bc, normalization_scale, normalize
 # The highway and the expert are used only by the experiment, below the Algorithm 1 banner.
-from expert import Expert, load as load_demos, record, run_episode, save as save_demos
+from expert import (Expert, load as load_demos, record, run_episode, save as save_demos,
+                    write_atomic)
 from highway import ACTION_NAMES, Highway
 
 # D is clipped to [REWARD_EPS, 1 - REWARD_EPS] before the reward -log(1 - D) is taken, so a
@@ -685,18 +688,7 @@ def save_state(path, state):
         "history": _json_array(state.history),
         "config": _json_array(state.config),
     }
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp_path = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_path, path)
-    except BaseException:
-        if os.path.exists(tmp_path):
-            os.remove(tmp_path)
-        raise
+    write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
 def load_state(path):
@@ -1025,11 +1017,11 @@ class Config:
     top_k: int = 8
     """K: number of best directions used in the update of theta."""
     step_size: float = 0.05
-    """alpha: the ARS step size."""
+    """α: the ARS step size."""
     noise: float = 0.05
-    """nu: scale of the exploration noise, theta +- nu delta."""
+    """ν: scale of the exploration noise, θ ± νδ."""
     disc_steps: int = 10
-    """Gradient steps on the discriminator phi per iteration."""
+    """Gradient steps on the discriminator D_φ per iteration."""
     disc_lr: float = 0.5
     """Step size of the discriminator's gradient descent."""
     disc_l2: float = 0.0
@@ -1044,8 +1036,8 @@ class Config:
     """Held-out evaluation episodes per policy (env seeds 2**31 + 10**6 + i)."""
     bc_steps: int = 2000
     """Gradient steps of the behaviour-cloning fit."""
-    n_rays: int = 32
-    """LIDAR rays of the highway (the paper's simulator: 360)."""
+    n_rays: int = 16
+    """LIDAR rays of the highway (the paper's simulator: 360; the highway's default: 32)."""
     episode_seconds: float = 40.0
     """Episode length in seconds (decisions at 2 Hz)."""
     vehicles: int = 12
@@ -1178,32 +1170,15 @@ def plot_results(results, history, folder):
 # results.json; every file written atomically
 # ---------------------------------------------------------------------------------------------
 
-def _write_atomic(path, text):
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+def _write_text(path, text):
+    write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
 def save_policy(path, policy, config):
     """policy.npz: theta, mu, sigma and the run's config (as JSON text), written atomically."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, theta=policy.theta, mu=policy.mu, sigma=policy.sigma,
-                     config=_json_array(dataclasses.asdict(config)))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    config_text = _json_array(dataclasses.asdict(config))
+    write_atomic(path, lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
+                                          sigma=policy.sigma, config=config_text))
 
 
 def load_policy(path):
@@ -1294,7 +1269,7 @@ def run_evaluation(config, folder, policy, demos, history):
     print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy "
           f"({time.perf_counter() - started:.1f} s), mean ± std over episodes\n")
     print(format_results(results))
-    _write_atomic(os.path.join(folder, "results.json"), json.dumps(results, indent=2) + "\n")
+    _write_text(os.path.join(folder, "results.json"), json.dumps(results, indent=2) + "\n")
     figures = plot_results(results, history, folder)
     print(f"\nwrote {os.path.join(folder, 'results.json')}"
           + (f" and {', '.join(figures)}" if figures else ""))
@@ -1307,7 +1282,7 @@ def run_training(config, folder, demos, state=None):
     workers = config.workers or os.cpu_count() or 1
     progress_path = os.path.join(folder, "progress.csv")
     if state is None:
-        _write_atomic(progress_path, ",".join(PROGRESS_COLUMNS) + "\n")
+        _write_text(progress_path, ",".join(PROGRESS_COLUMNS) + "\n")
     last = {"state": state}
     started = time.perf_counter()
 
@@ -1349,7 +1324,7 @@ def experiment(config, folder, demos_path=None, resume=False):
         state_path = os.path.join(folder, "state.npz")
         if os.path.exists(state_path):
             state = load_state(state_path)
-    _write_atomic(os.path.join(folder, "config.json"),
+    _write_text(os.path.join(folder, "config.json"),
                   json.dumps(dataclasses.asdict(config), indent=2) + "\n")
     print(f"run folder {folder}")
     env = Highway(**env_config(config))
@@ -1385,25 +1360,16 @@ def watch(folder, fps):
 # The command line
 # ---------------------------------------------------------------------------------------------
 
-def _field_doc(name):
-    """The one-line docstring under a Config field (read from this file's source)."""
-    return _CONFIG_DOCS.get(name, "")
-
-
-_CONFIG_DOCS = {
-    "iters": "Max Iteration: AILRS iterations", "n_directions": "N: directions per iteration "
-    "(2N rollouts)", "top_k": "K: best directions used in the update (1 <= K <= N)",
-    "step_size": "alpha: ARS step size", "noise": "nu: exploration noise scale",
-    "disc_steps": "gradient steps on the discriminator phi per iteration",
-    "disc_lr": "step size of the discriminator's gradient descent",
-    "disc_l2": "L2 weight on the discriminator's weights", "seed": "the one training seed",
-    "workers": "rollout processes; 0 = all cores (results do not depend on it)",
-    "demo_episodes": "expert episodes recorded as demonstrations",
-    "eval_episodes": "held-out evaluation episodes per policy",
-    "bc_steps": "gradient steps of the behaviour-cloning fit",
-    "n_rays": "LIDAR rays (the paper's simulator: 360)",
-    "episode_seconds": "episode length in seconds", "vehicles": "other vehicles on the highway",
-}
+def _config_docs():
+    """{field: its one-line docstring} read from the Config class's source, for --help."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(Config)))
+    body = tree.body[0].body
+    docs = {}
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)):
+            docs[node.target.id] = after.value.value
+    return docs
 
 
 class _Parser(argparse.ArgumentParser):
@@ -1414,12 +1380,12 @@ class _Parser(argparse.ArgumentParser):
 def _parser():
     parser = _Parser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
                      "demonstrations, training, BC baseline, the paper's comparison.")
-    defaults = Config()
+    defaults, docs = Config(), _config_docs()
     for field in dataclasses.fields(Config):
         default = getattr(defaults, field.name)
         parser.add_argument("--" + field.name.replace("_", "-"), type=type(default),
                             default=None, metavar=field.name.upper(),
-                            help=f"{_field_doc(field.name)} (default {default})")
+                            help=f"{docs[field.name]} (default {default})")
     parser.add_argument("--demos", metavar="PATH", help="reuse these demonstrations (.npz)")
     parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<time>-seed<seed>)")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
@@ -1493,6 +1459,9 @@ def main(argv=None):
         return experiment(config, folder, demos_path=args.demos, resume=bool(args.resume))
     except ValueError as error:
         parser.exit(2, f"ailrs.py: error: {error}\n")
+    except KeyboardInterrupt:  # outside training (which handles its own): stop quietly
+        print("\ninterrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

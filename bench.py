@@ -2,6 +2,8 @@
 
     python bench.py            # highway decision steps per second, one core
     python bench.py --quick    # shorter runs
+    python bench.py --sweep search          # AILRS settings: agreement, speed, collisions (slow)
+    python bench.py --sweep discriminator   # a second round
 
 Each figure is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process.
@@ -37,11 +39,95 @@ def steps_per_second(config, steps, seed=0, repeats=3):
     return best
 
 
+# The settings compared by --sweep, each trained for the same number of iterations and evaluated
+# on the same held-out episodes; `demo_episodes` (default 20) sets the demonstrations recorded.
+SWEEPS = {
+    "search": [
+        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05),
+        dict(n_directions=8, top_k=4, step_size=0.05, noise=0.05),
+        dict(n_directions=8, top_k=4, step_size=0.1, noise=0.1),
+        dict(n_directions=8, top_k=4, step_size=0.02, noise=0.03),
+        dict(n_directions=8, top_k=4, step_size=0.05, noise=0.05, disc_lr=0.1),
+        dict(n_directions=8, top_k=4, step_size=0.05, noise=0.05, disc_steps=50),
+    ],
+    "discriminator": [
+        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, demo_episodes=50),
+        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, disc_l2=0.01),
+        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, disc_l2=0.1),
+        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.02),
+        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, disc_steps=50, disc_lr=0.2),
+        dict(n_directions=16, top_k=4, step_size=0.05, noise=0.05),
+    ],
+}
+
+
+def _sweep_one(job):
+    """Train one setting with one seed; evaluate every `every` iterations."""
+    import ailrs
+    from expert import Expert, load
+
+    settings, seed, iters, every, demos_path, episodes = job
+    settings = {k: v for k, v in settings.items() if k != "demo_episodes"}
+    env = Highway()
+    expert = Expert.for_env(env)
+    demos = load(demos_path)
+    curve = []
+
+    def callback(state, record):
+        if state.iteration % every == 0:
+            m = ailrs.evaluate(env, state.policy(), expert, episodes)
+            curve.append((state.iteration, float(m["agreement"].mean()),
+                          float(m["speed"].mean()), 100.0 * float(m["collision"].mean())))
+
+    start = time.perf_counter()
+    ailrs.train(Highway, demos, iters=iters, seed=seed, callback=callback, **settings)
+    return job[0], seed, curve, time.perf_counter() - start
+
+
+def sweep(name, iters, seeds, every, episodes, processes):
+    """Print agreement / speed / collisions per 100 along training for each setting of
+    SWEEPS[name]."""
+    import multiprocessing
+    import os
+    import tempfile
+
+    from expert import Expert, record, save
+
+    import ailrs
+
+    env = Highway()
+    folder = tempfile.mkdtemp()
+    paths = {}
+    for settings in SWEEPS[name]:
+        count = settings.get("demo_episodes", 20)
+        if count not in paths:
+            paths[count] = os.path.join(folder, f"demos{count}.npz")
+            save(paths[count], record(env, Expert.for_env(env), count, ailrs.DEMO_SEED_BASE))
+    jobs = [(settings, seed, iters, every, paths[settings.get("demo_episodes", 20)], episodes)
+            for settings in SWEEPS[name] for seed in range(seeds)]
+    print(f"{iters} iterations, seeds 0..{seeds - 1}, {episodes} held-out episodes at every "
+          f"{every}th iteration: agreement / speed km/h / collisions per 100 (one process a run)")
+    with multiprocessing.Pool(processes) as pool:
+        for settings, seed, curve, seconds in pool.imap(_sweep_one, jobs):
+            cells = "  ".join(f"{it}: {a:.2f}/{v:.0f}/{c:.0f}" for it, a, v, c in curve)
+            print(f"{settings} seed {seed} ({seconds:.0f} s)  {cells}", flush=True)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5000, help="decision steps a run")
     parser.add_argument("--quick", action="store_true", help="1000 steps a run")
+    parser.add_argument("--sweep", choices=sorted(SWEEPS), help="compare AILRS settings (slow)")
+    parser.add_argument("--iters", type=int, default=200, help="iterations a --sweep run")
+    parser.add_argument("--seeds", type=int, default=2, help="seeds a --sweep setting")
+    parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
     args = parser.parse_args(argv)
+    if args.sweep:
+        if args.iters < 1 or args.seeds < 1 or args.processes < 1:
+            parser.exit(2, "bench.py: --iters, --seeds and --processes must be >= 1\n")
+        sweep(args.sweep, args.iters, args.seeds, every=max(args.iters // 4, 1), episodes=10,
+              processes=args.processes)
+        return 0
     steps = 1000 if args.quick else args.steps
     if steps < 1:
         parser.exit(2, "bench.py: --steps must be >= 1\n")

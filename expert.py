@@ -348,22 +348,30 @@ def _demo_arrays(demos):
     return arrays
 
 
-def save(path, demos):
-    """Write ``demos`` to ``path`` (.npz) atomically: a temp file in the same folder, then a
-    rename, so a crash never leaves half a file under the name."""
+def write_atomic(path, write):
+    """Write a file atomically: ``write(f)`` fills a temp file in the same folder (binary mode),
+    which is synced and renamed over ``path``, so ``path`` always holds either the old file or the
+    complete new one, even if the process dies while writing."""
     path = os.fspath(path)
-    arrays = _demo_arrays(demos)
-    meta = dict(demos.meta, digest=_arrays_digest(arrays))
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".demos-", suffix=".npz.tmp")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def save(path, demos):
+    """Write ``demos`` to ``path`` (.npz) atomically (see `write_atomic`)."""
+    arrays = _demo_arrays(demos)
+    meta = dict(demos.meta, digest=_arrays_digest(arrays))
+    write_atomic(path, lambda f: np.savez(f, meta=np.array(json.dumps(meta)), **arrays))
 
 
 _DTYPES = dict(observations="f", actions="iu", lengths="iu", seeds="iu", collided="b")

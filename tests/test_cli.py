@@ -178,5 +178,16 @@ def test_a_used_run_folder_is_not_overwritten(tiny_run):
 def test_help_names_every_paper_symbol():
     r = run("--help")
     assert r.returncode == 0
-    for text in ("N: directions", "K: best directions", "alpha", "nu:", "Max Iteration"):
+    for text in ("N: random directions", "K: number of best", "α: the ARS", "ν: scale", "Max Iteration"):
         assert text in r.stdout
+
+
+def test_figures_with_matplotlib(tiny_run, tmp_path):
+    pytest.importorskip("matplotlib")
+    folder, _ = tiny_run
+    results = json.loads((folder / "results.json").read_text())
+    history = ailrs.load_state(folder / "state.npz").history
+    written = ailrs.plot_results(results, history, str(tmp_path))
+    assert written == ["lane_changes.png", "lane_change_reward.png", "learning_curve.png"]
+    for name in written:
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

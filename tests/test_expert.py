@@ -186,7 +186,7 @@ def test_round_trip(demos, tmp_path):
     for k in METRICS:
         np.testing.assert_array_equal(back.metrics[k], demos.metrics[k])
     assert back.meta["format"] == DEMOS_FORMAT and "digest" in back.meta
-    assert not list(tmp_path.glob(".demos-*"))  # no temp file left behind
+    assert not list(tmp_path.glob(".tmp-*"))  # no temp file left behind
 
 
 def write_raw(path, arrays, meta, fix_digest=True):
