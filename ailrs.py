@@ -1068,13 +1068,10 @@ RESULT_METRICS = ("speed", "lane_changes", "lane_changes_normalized", "lane_chan
                   "overtakes", "collisions_per_100", "return", "agreement")
 
 
-def evaluate(env, policy, expert, episodes, *, act=None):
-    """Run ``policy`` on the held-out seeds; per-episode metrics plus agreement with the expert.
-
-    Agreement is the share of the policy's own visited states where the expert would have
-    chosen the same action. ``act`` maps an observation to an action (default: policy.act).
-    """
-    act = act or (lambda obs: policy.act(np.asarray(obs, dtype=np.float64)))
+def evaluate(env, act, expert, episodes):
+    """Run the policy ``act`` (observation → action) on the held-out seeds: per-episode metrics
+    plus agreement with the expert, the share of the policy's own visited states where the
+    expert would have chosen the same action."""
     rows = []
     for i in range(episodes):
         observations, actions, metrics = run_episode(env, act, EVAL_SEED_BASE + i)
@@ -1261,9 +1258,9 @@ def run_evaluation(config, folder, policy, demos, history):
                                      steps=config.bc_steps))
     started = time.perf_counter()
     per_policy = {
-        "expert": evaluate(env, None, expert, config.eval_episodes, act=expert),
-        "ailrs": evaluate(env, policy, expert, config.eval_episodes),
-        "bc": evaluate(env, bc_policy, expert, config.eval_episodes),
+        "expert": evaluate(env, expert, expert, config.eval_episodes),
+        "ailrs": evaluate(env, policy.act, expert, config.eval_episodes),
+        "bc": evaluate(env, bc_policy.act, expert, config.eval_episodes),
     }
     results = summarize_results(per_policy)
     print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy "
@@ -1303,9 +1300,10 @@ def run_training(config, folder, demos, state=None):
     except KeyboardInterrupt:
         interrupted = True
         snapshot = last["state"]
-        if snapshot is None:
-            n = Highway(**env_config(config)).observation_space.shape[0]
-            policy, history = LinearPolicy.initial(5, n), []
+        if snapshot is None:  # stopped during the first iteration: the initial policy
+            env = Highway(**env_config(config))
+            policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
+            history = []
         else:
             policy, history = snapshot.policy(), snapshot.history
         done = 0 if snapshot is None else snapshot.iteration
@@ -1346,7 +1344,7 @@ def watch(folder, fps):
     obs, _ = env.reset(seed=EVAL_SEED_BASE)
     done = False
     while not done:
-        action = policy.act(np.asarray(obs, dtype=np.float64))
+        action = policy.act(obs)
         obs, _, terminated, truncated, _ = env.step(action)
         done = terminated or truncated
         clear = "\x1b[H\x1b[2J" if fps and sys.stdout.isatty() else "\n"

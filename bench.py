@@ -4,6 +4,7 @@
     python bench.py --quick    # shorter runs
     python bench.py --sweep search          # AILRS settings: agreement, speed, collisions (slow)
     python bench.py --sweep discriminator   # a second round
+    python bench.py --dagger                # what agreement the linear policy class can reach
 
 Each figure is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process.
@@ -41,6 +42,9 @@ def steps_per_second(config, steps, seed=0, repeats=3):
 
 # The settings compared by --sweep, each trained for the same number of iterations and evaluated
 # on the same held-out episodes; `demo_episodes` (default 20) sets the demonstrations recorded.
+# The sweeps were run on the highway's default 32 rays, before the experiment moved to 16.
+SWEEP_ENV = dict(n_rays=32)
+
 SWEEPS = {
     "search": [
         dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05),
@@ -68,19 +72,20 @@ def _sweep_one(job):
 
     settings, seed, iters, every, demos_path, episodes = job
     settings = {k: v for k, v in settings.items() if k != "demo_episodes"}
-    env = Highway()
+    env = Highway(**SWEEP_ENV)
     expert = Expert.for_env(env)
     demos = load(demos_path)
     curve = []
 
     def callback(state, record):
         if state.iteration % every == 0:
-            m = ailrs.evaluate(env, state.policy(), expert, episodes)
+            m = ailrs.evaluate(env, state.policy().act, expert, episodes)
             curve.append((state.iteration, float(m["agreement"].mean()),
                           float(m["speed"].mean()), 100.0 * float(m["collision"].mean())))
 
     start = time.perf_counter()
-    ailrs.train(Highway, demos, iters=iters, seed=seed, callback=callback, **settings)
+    ailrs.train(lambda: Highway(**SWEEP_ENV), demos, iters=iters, seed=seed, callback=callback,
+                **settings)
     return job[0], seed, curve, time.perf_counter() - start
 
 
@@ -95,7 +100,7 @@ def sweep(name, iters, seeds, every, episodes, processes):
 
     import ailrs
 
-    env = Highway()
+    env = Highway(**SWEEP_ENV)
     folder = tempfile.mkdtemp()
     paths = {}
     for settings in SWEEPS[name]:
@@ -113,15 +118,50 @@ def sweep(name, iters, seeds, every, episodes, processes):
             print(f"{settings} seed {seed} ({seconds:.0f} s)  {cells}", flush=True)
 
 
+def dagger(rounds=8, episodes=20):
+    """How far the linear policy class can agree with the expert on its own states.
+
+    DAgger (Ross et al. 2011): fit BC, run it, label the states it visits with the expert's
+    actions, add them to the data, refit. It queries the expert on the learner's states, which
+    AILRS may not, so it is a reference for the policy class, not a baseline for the paper.
+    """
+    import ailrs
+    from bc import fit_bc
+    from expert import Expert, record, run_episode
+
+    config = ailrs.Config()
+    env = Highway(**ailrs.env_config(config))
+    expert = Expert.for_env(env)
+    demos = record(env, expert, config.demo_episodes, ailrs.DEMO_SEED_BASE)
+    states, actions = demos.observations, demos.actions
+    print(f"DAgger on the experiment's highway ({config.n_rays} rays), {episodes} held-out "
+          "episodes a round")
+    for r in range(rounds):
+        policy = ailrs.LinearPolicy(*fit_bc(states, actions, 5, steps=config.bc_steps))
+        held_out = ailrs.evaluate(env, policy.act, expert, episodes)
+        print(f"round {r}: {len(actions):6d} pairs  on-policy agreement "
+              f"{held_out['agreement'].mean():.3f}  speed {held_out['speed'].mean():.1f} km/h  "
+              f"collisions/100 {100 * held_out['collision'].mean():.0f}", flush=True)
+        for i in range(episodes):  # new states, labelled by the expert (seeds below 2**31)
+            obs, _, _ = run_episode(env, policy.act, 10**6 + r * episodes + i)
+            states = np.concatenate([states, obs])
+            actions = np.concatenate([actions, [expert(o) for o in obs]])
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5000, help="decision steps a run")
     parser.add_argument("--quick", action="store_true", help="1000 steps a run")
     parser.add_argument("--sweep", choices=sorted(SWEEPS), help="compare AILRS settings (slow)")
+    parser.add_argument("--dagger", action="store_true",
+                        help="DAgger: what on-policy agreement the linear class can reach")
     parser.add_argument("--iters", type=int, default=200, help="iterations a --sweep run")
     parser.add_argument("--seeds", type=int, default=2, help="seeds a --sweep setting")
     parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
     args = parser.parse_args(argv)
+    if args.dagger:
+        dagger()
+        return 0
     if args.sweep:
         if args.iters < 1 or args.seeds < 1 or args.processes < 1:
             parser.exit(2, "bench.py: --iters, --seeds and --processes must be >= 1\n")
