@@ -28,6 +28,7 @@ seed gives the same result, with any number of worker processes.
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
 import json
 import multiprocessing
@@ -1050,16 +1051,6 @@ def env_config(config):
                 vehicles=config.vehicles)
 
 
-class _Maker:
-    """A picklable zero-argument env maker (for worker processes)."""
-
-    def __init__(self, kwargs):
-        self.kwargs = dict(kwargs)
-
-    def __call__(self):
-        return Highway(**self.kwargs)
-
-
 # ---------------------------------------------------------------------------------------------
 # Evaluation: the paper's comparison
 # ---------------------------------------------------------------------------------------------
@@ -1217,11 +1208,11 @@ def _progress_row(record):
     return ",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in values)
 
 
-def _progress_line(record, iters, elapsed):
-    """One printed line per iteration."""
+def _progress_line(record, iters, elapsed, first):
+    """One printed line per iteration; ``first`` is the iteration this session started at."""
     info = record["info_mean"]
     done = record["iteration"] + 1
-    eta = elapsed / done * (iters - done) if done else 0.0
+    eta = elapsed / (done - first) * (iters - done)
     return (f"iter {done:4d}/{iters}  D(expert) {record['d_expert']:.2f}  "
             f"D(policy) {record['d_policy']:.2f}  reward {record['reward_mean']:7.2f}  "
             f"speed {info.get('speed', float('nan')):5.1f} km/h  "
@@ -1281,6 +1272,7 @@ def run_training(config, folder, demos, state=None):
     if state is None:
         _write_text(progress_path, ",".join(PROGRESS_COLUMNS) + "\n")
     last = {"state": state}
+    first = 0 if state is None else state.iteration
     started = time.perf_counter()
 
     def checkpoint(snapshot, record):
@@ -1288,11 +1280,12 @@ def run_training(config, folder, demos, state=None):
         with open(progress_path, "a") as f:
             f.write(_progress_row(record) + "\n")
         last["state"] = snapshot
-        print(_progress_line(record, config.iters, time.perf_counter() - started), flush=True)
+        print(_progress_line(record, config.iters, time.perf_counter() - started, first),
+              flush=True)
 
     try:
         policy, history = train(
-            _Maker(env_config(config)), demos, iters=config.iters,
+            functools.partial(Highway, **env_config(config)), demos, iters=config.iters,
             n_directions=config.n_directions, top_k=config.top_k, step_size=config.step_size,
             noise=config.noise, seed=config.seed, workers=workers, disc_steps=config.disc_steps,
             disc_lr=config.disc_lr, disc_l2=config.disc_l2, callback=checkpoint, state=state)

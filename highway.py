@@ -304,13 +304,16 @@ class Highway:
     def _build_space(self):
         """One pymunk space for the life of the env: guard rails and one box per vehicle.
 
-        All vehicles are kinematic bodies. numpy holds the true state; after every substep
-        the poses are copied into pymunk in one batched call and the space is stepped, which
-        refreshes the shapes' bounding boxes for the LIDAR and the collision query.
+        The other vehicles are kinematic bodies, the ego a dynamic one. numpy holds the true
+        state; after every substep the poses are copied into pymunk in one batched call and
+        the space is stepped, which refreshes the shapes' bounding boxes for the LIDAR and
+        runs the collision detection.
         """
         self.space = pymunk.Space()
         road = self.lanes * self.lane_width
-        rail_length = 1.0e6  # m; an episode at 120 km/h for an hour is 120 km
+        # Rails long enough for the longest episode at top speed, and the traffic beyond it.
+        rail_length = (self.config["episode_seconds"] * self.v_max
+                       + self.config["traffic_ahead"] + self.lidar.max_range + 1000.0)
         rail_filter = pymunk.ShapeFilter(categories=CAT_RAIL)
         for y in (0.0, road):
             rail = pymunk.Segment(self.space.static_body, (-1.0e4, y), (rail_length, y), 0.0)
@@ -475,10 +478,11 @@ class Highway:
                 raise ValueError(f"traffic entry {i - 1} {rows[i - 1]}: lane must be in "
                                  f"0..{self.lanes - 1}, x finite, speed_kmh >= 0")
             self.lane_from[i], self.x[i], self.v0[i] = lane, x, kmh * KMH
-        for lane in range(self.lanes):
+        for lane in range(self.lanes):  # the ego (x = 0) included
             xs = np.sort(self.x[self.lane_from == lane])
             if np.any(np.diff(xs) < CAR_LENGTH):
-                raise ValueError(f"traffic: two vehicles overlap in lane {lane}")
+                raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in "
+                                 f"lane {lane}")
 
     # ------------------------------------------------------------------ step
     def step(self, action):

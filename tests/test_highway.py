@@ -436,3 +436,18 @@ def test_demo_runs():
     bad = subprocess.run([sys.executable, "highway.py", "--seconds", "-1"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "seconds" in bad.stderr
+
+
+def test_scene_overlapping_the_ego_is_rejected():
+    env = Highway(vehicles=1)
+    with pytest.raises(ValueError, match="overlap"):
+        env.reset(options={"ego_lane": 1, "traffic": [(1, 2.0, 90.0)]})
+
+
+def test_guard_rails_outlast_the_longest_episode():
+    env = Highway(vehicles=0, episode_seconds=3600.0)
+    env.reset(seed=0)
+    env.x[0] = 3600.0 * env.v_max  # where an hour at top speed ends
+    env._sync_space()
+    obs = env._observation()
+    assert obs[env.lidar.n_rays // 4] < 1.0 and obs[3 * env.lidar.n_rays // 4] < 1.0
