@@ -392,7 +392,7 @@ def test_fuzz_random_actions_many_seeds():
     env = Highway()
     rng = np.random.default_rng(123)
     steps = 0
-    for seed in range(12):
+    for seed in range(30):
         obs, _ = env.reset(seed=seed)
         done = False
         while not done:
@@ -402,8 +402,8 @@ def test_fuzz_random_actions_many_seeds():
             assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
             assert math.isfinite(reward)
             assert all(math.isfinite(float(v)) for v in info.values())
-    assert steps >= 500
-    # and a few thousand more steps on other configurations
+    assert steps >= 1500
+    # and more on other configurations
     for config in (dict(lanes=2, vehicles=12), dict(lanes=6, vehicles=40, n_rays=16)):
         env = Highway(**config)
         for seed in range(6):
@@ -414,7 +414,7 @@ def test_fuzz_random_actions_many_seeds():
                 steps += 1
                 done = terminated or truncated
                 assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
-    assert steps >= 1500
+    assert steps >= 3000
 
 
 # ------------------------------------------------------------------ rendering and demo
