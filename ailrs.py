@@ -25,7 +25,6 @@ paper:". Every random draw comes from one np.random.Generator made from one seed
 seed gives the same result, with any number of worker processes.
 """
 
-import argparse
 import ast
 import dataclasses
 import functools
@@ -45,7 +44,7 @@ from bc import fit_bc, normalization_scale, normalize
 # The highway and the expert are used only by the experiment, below the Algorithm 1 banner.
 from expert import (Expert, load as load_demos, record, run_episode, save as save_demos,
                     write_atomic)
-from highway import ACTION_NAMES, Highway
+from highway import Highway, OneLineParser, play
 
 # D is clipped to [REWARD_EPS, 1 - REWARD_EPS] before the reward -log(1 - D) is taken, so a
 # reward is always finite: between about 1e-6 and -log(1e-6) = 13.8 a step.
@@ -1334,16 +1333,7 @@ def watch(folder, fps):
     if policy.n_features != env.observation_space.shape[0]:
         raise ValueError(f"{folder}: the policy expects {policy.n_features} inputs, the env "
                          f"gives {env.observation_space.shape[0]}")
-    obs, _ = env.reset(seed=EVAL_SEED_BASE)
-    done = False
-    while not done:
-        action = policy.act(obs)
-        obs, _, terminated, truncated, _ = env.step(action)
-        done = terminated or truncated
-        clear = "\x1b[H\x1b[2J" if fps and sys.stdout.isatty() else "\n"
-        print(f"{clear}{env.render()}\nailrs: {ACTION_NAMES[action]}", flush=True)
-        if fps:
-            time.sleep(1.0 / fps)
+    play(env, policy.act, seed=EVAL_SEED_BASE, fps=fps, label="ailrs")
     return 0
 
 
@@ -1363,13 +1353,8 @@ def _config_docs():
     return docs
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line and exit code 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def _parser():
-    parser = _Parser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
+    parser = OneLineParser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
                      "demonstrations, training, BC baseline, the paper's comparison.")
     defaults, docs = Config(), _config_docs()
     for field in dataclasses.fields(Config):

@@ -137,7 +137,8 @@ def dagger(rounds=8, episodes=20):
     print(f"DAgger on the experiment's highway ({config.n_rays} rays), {episodes} held-out "
           "episodes a round")
     for r in range(rounds):
-        policy = ailrs.LinearPolicy(*fit_bc(states, actions, 5, steps=config.bc_steps))
+        policy = ailrs.LinearPolicy(*fit_bc(states, actions, env.action_space.n,
+                                            steps=config.bc_steps))
         held_out = ailrs.evaluate(env, policy.act, expert, episodes)
         print(f"round {r}: {len(actions):6d} pairs  on-policy agreement "
               f"{held_out['agreement'].mean():.3f}  speed {held_out['speed'].mean():.1f} km/h  "

@@ -40,20 +40,18 @@ atomically, checked by a SHA-256 digest and loaded with ``allow_pickle=False``.
     python expert.py --compare 50                     # expert vs keep-lane vs random table
 """
 
-import argparse
 import dataclasses
 import hashlib
 import json
 import math
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
-                     RIGHT, Highway)
+                     RIGHT, Highway, OneLineParser, play)
 
 VERSION = "0.1.0"
 DEMOS_FORMAT = "ailrs-demonstrations-v1"
@@ -472,13 +470,8 @@ def format_table(rows):
     return "\n".join(lines)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line and exit code 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def main(argv=None):
-    parser = _Parser(prog="expert.py", description="Record, watch or measure the expert.")
+    parser = OneLineParser(prog="expert.py", description="Record, watch or measure the expert.")
     parser.add_argument("--episodes", type=int, default=20, help="episodes to record")
     parser.add_argument("--out", default="demos.npz", help="where to write the demonstrations")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses env seed SEED + i")
@@ -498,17 +491,7 @@ def main(argv=None):
 
     if args.watch:
         env = Highway(render_mode="ansi")
-        expert = Expert.for_env(env)
-        obs, info = env.reset(seed=args.seed)
-        done = False
-        while not done:
-            action = expert(obs)
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-            clear = "\x1b[H\x1b[2J" if args.fps and sys.stdout.isatty() else "\n"
-            print(f"{clear}{env.render()}\nexpert: {ACTION_NAMES[action]}", flush=True)
-            if args.fps:
-                time.sleep(1.0 / args.fps)
+        play(env, Expert.for_env(env), seed=args.seed, fps=args.fps, label="expert")
         return 0
 
     if args.compare is not None:

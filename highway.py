@@ -784,25 +784,39 @@ def simple_policy(obs):
     return ACCELERATE if obs[-1] < 0.95 else KEEP
 
 
+def play(env, policy, *, seed, fps, label):
+    """Drive one episode of ``policy`` (obs → action) in an ``ansi`` env, printing a frame a
+    decision (``fps`` frames a second, 0 for no pause); returns the last step's info."""
+    obs, info = env.reset(seed=seed)
+    done = False
+    while not done:
+        action = policy(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        clear = "\x1b[H\x1b[2J" if fps and sys.stdout.isatty() else "\n"
+        print(f"{clear}{env.render()}\n{label}: {ACTION_NAMES[action]}", flush=True)
+        if fps:
+            time.sleep(1.0 / fps)
+    return info
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with a one-line error message (and exit code 2), no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Watch a short drive on the highway.")
+    parser = OneLineParser(prog="highway.py", description="Watch a short drive on the highway.")
     parser.add_argument("--seconds", type=float, default=20.0, help="how long to drive")
     parser.add_argument("--seed", type=int, default=0, help="episode seed")
     parser.add_argument("--fps", type=float, default=8.0, help="frames a second (0: no pause)")
     args = parser.parse_args(argv)
     if not (args.seconds > 0 and args.fps >= 0 and args.seed >= 0):
-        parser.exit(2, "highway.py: --seconds must be > 0, --fps >= 0, --seed >= 0\n")
+        parser.error("--seconds must be > 0, --fps >= 0, --seed >= 0")
     env = Highway(render_mode="ansi", episode_seconds=args.seconds)
-    obs, info = env.reset(seed=args.seed)
-    done = False
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(simple_policy(obs))
-        done = terminated or truncated
-        sys.stdout.write("\x1b[H\x1b[2J" if args.fps and sys.stdout.isatty() else "\n")
-        sys.stdout.write(env.render() + "\n")
-        sys.stdout.flush()
-        if args.fps:
-            time.sleep(1.0 / args.fps)
+    info = play(env, simple_policy, seed=args.seed, fps=args.fps, label="simple policy")
     print(f"episode over: {'collision' if info['collision'] else 'time limit'}, "
           f"{info['distance']:.0f} m at {info['distance'] / max(info['time'], 1e-9) * 3.6:.0f} "
           f"km/h on average, {info['lane_changes']} lane changes, {info['overtakes']} overtakes")

@@ -1,7 +1,6 @@
 """`python ailrs.py` end to end on a tiny budget: run folder, resume, Ctrl-C, workers, bad input."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
