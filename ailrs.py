@@ -1,62 +1,439 @@
 """AILRS: adversarial imitation learning via random search (Shin & Kim 2019), in plain numpy.
 
-AILRS learns a linear policy from an expert's demonstrations without ever seeing the
-environment's reward. It is GAIL with the policy optimiser swapped for augmented random search
-(ARS, Mania et al. 2018):
+AILRS learns a linear policy from an expert's demonstrations without ever seeing the env's
+reward. It is GAIL with the policy optimiser swapped for augmented random search (ARS, Mania,
+Guy & Recht 2018): a discriminator D(s, a) learns to tell the expert's state-action pairs from
+the policy's (a least-squares GAN loss), -log(1 - D) is the policy's reward, and theta moves
+along the random directions whose perturbed rollouts earned the most.
 
-* the policy is linear in the normalised state,
-      pi(s) = theta diag(Sigma)^-1/2 (s - mu),   theta in R^{p x n}, action = argmax of p scores,
-  with mu, Sigma the running mean and variance of every state seen in training;
-* a discriminator D(s, a) in (0, 1) is trained to tell the expert's state-action pairs from the
-  policy's, with the least-squares GAN loss;
-* the policy's reward is -log(1 - D(s, a)): high where the pairs look like the expert's;
-* theta moves by random search: N random directions delta_i, a rollout with theta + nu delta_i and
-  one with theta - nu delta_i each, and a step along the directions whose returns differ most.
+The file reads top to bottom in two parts:
 
-The first half of this file is Algorithm 1 of the paper, general over any environment with
-gymnasium's reset/step API and a discrete action space; read it next to the paper. Its parts, in
-order: the running state statistics (mu, Sigma), the linear policy, the ARS update of theta, the
-discriminator, rollouts, the resumable training state, and `train`, whose loop follows
-Algorithm 1 line by line. A banner marks where Algorithm 1 ends and the experiment (the command
-line, highway-specific evaluation) begins.
+1. **Algorithm 1**, in numpy alone, for any env with gymnasium's reset/step API and discrete
+   actions. First the loop, `algorithm_1`, with a comment quoting each line of the paper's
+   Algorithm 1 above the code that does it; then its pieces in the order the loop uses them:
+   the normalisation (mu, Sigma) and `RunningStat`, `LinearPolicy` and `rollout`, the
+   least-squares `Discriminator`, and `ars_update`. Read it next to the paper.
+2. Below a banner, the **plumbing**: `train` (argument checks, resume, worker processes), the
+   saved training state, the experiment on the highway (demonstrations, the BC baseline,
+   evaluation, the comparison, figures) and the command line, `python ailrs.py`. Only the
+   experiment imports `highway` and `expert`, and only where it needs them.
 
-Every departure from the paper is written down where it happens, starting "Departure from the
-paper:". Every random draw comes from one np.random.Generator made from one seed, so the same
-seed gives the same result, with any number of worker processes.
+Every departure from the paper is marked "Departure from the paper:" where it happens and listed
+in the README. Every random draw comes from one np.random.Generator made from one seed, so the
+same seed gives the same result, with any number of worker processes.
 """
 
-import ast
 import dataclasses
-import functools
-import inspect
-import json
-import multiprocessing
-import os
-import signal
-import sys
-import textwrap
-import time
-import zipfile
 
 import numpy as np
 
-from bc import fit_bc, normalization_scale, normalize
-# The highway and the expert are used only by the experiment, below the Algorithm 1 banner.
-from expert import (Expert, load as load_demos, record, run_episode, save as save_demos,
-                    write_atomic)
-from highway import Highway, OneLineParser, play
+# =============================================================================================
+# Algorithm 1: the loop first, then its pieces in the order it uses them
+# =============================================================================================
 
-# D is clipped to [REWARD_EPS, 1 - REWARD_EPS] before the reward -log(1 - D) is taken, so a
-# reward is always finite: between about 1e-6 and -log(1e-6) = 13.8 a step.
+def initialize(n_actions, n_features, *, seed, disc_l2=0.0):
+    """"Initialize: theta_0 = 0 in R^{p x n}, mu_0 = 0 in R^n, Sigma_0 = I_n"; and phi_0 = 0
+    (D = 1/2 everywhere), and the run's one random generator."""
+    theta = np.zeros((n_actions, n_features))
+    stat = RunningStat(n_features)          # empty: mu_0 = 0, Sigma_0 = I (see mu_sigma)
+    disc = Discriminator(n_actions, n_features, l2=disc_l2)
+    return theta, stat, disc, np.random.default_rng(seed)
+
+
+def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, *, iters,
+                n_directions, top_k, step_size, noise, disc_steps, disc_lr, after_iteration):
+    """Algorithm 1 from iteration t up to iters; returns (theta, stat, disc), updated.
+
+    Input: alpha = step_size, N = n_directions, K = top_k, nu = noise; the expert's pairs
+    demo_obs (T, n), demo_actions (T,). Plumbing from `train`, which changes no number:
+    collect(thetas, mu, sigma, env_seeds) runs one rollout of LinearPolicy(theta, mu, sigma)
+    per theta and returns the Rollouts in order; after_iteration records the iteration.
+    """
+    while t < iters:   # "repeat ... until Max Iteration"
+        mu, sigma = mu_sigma(stat)   # mu_t, Sigma_t, frozen for the whole iteration
+
+        # "Sample delta_t = {delta_1, delta_2, ..., delta_N; delta_i in R^{p x n}} with i.i.d."
+        deltas = rng.standard_normal((n_directions,) + theta.shape)
+        # Departure from the paper: the rollouts of +delta_i and -delta_i share one env seed
+        # (common random numbers), so r+ - r- measures the direction, not the luck of two
+        # different episodes. ARS gives every rollout its own episode.
+        env_seeds = rng.integers(0, 2**31 - 1, size=n_directions)
+
+        # "Collect 2N rollouts and their corresponding rewards using the 2N policies
+        #  pi_{t,+-delta_i}(s) = (theta_t +- nu delta_i) diag(Sigma_t)^-1/2 (s - mu_t)",
+        #  in the order +delta_1, -delta_1, +delta_2, ...
+        thetas, seeds = [], []
+        for i in range(n_directions):
+            thetas += [theta + noise * deltas[i], theta - noise * deltas[i]]
+            seeds += [int(env_seeds[i]), int(env_seeds[i])]
+        rollouts = collect(thetas, mu, sigma, seeds)   # PLUMBING: here, or in worker processes
+        policy_obs = np.concatenate([r.observations for r in rollouts])
+        policy_actions = np.concatenate([r.actions for r in rollouts])
+
+        # "Update discriminator parameter phi_t": grad_phi L_LS on the expert's pairs (target
+        #  b = 1) against the pairs of all 2N rollouts (target a = 0), normalised by mu_t, Sigma_t.
+        expert_hat = normalize(demo_obs, mu, sigma)
+        policy_hat = normalize(policy_obs, mu, sigma)
+        disc_loss = disc.update(expert_hat, demo_actions, policy_hat, policy_actions,
+                                steps=disc_steps, lr=disc_lr)
+
+        # "r(pi_{t,(i),+-}) = E_{(s,a) ~ pi_{t,+-delta_i}}[-log(1 - D_phi_t(s, a))]", the
+        #  just-updated D.
+        # Departure from the paper: a rollout's reward is the sum over its steps, not the mean.
+        # The mean pays nothing for crashing early: a short episode with a few expert-like
+        # steps would score as well as a full one. (Every step's reward is > 0, so the sum
+        # also pays for staying in the episode, as an expert that does not crash does.)
+        step_rewards = disc.reward(policy_hat, policy_actions)
+        ends = np.cumsum([r.length for r in rollouts])[:-1]
+        returns = np.array([chunk.sum() for chunk in np.split(step_rewards, ends)])
+        r_plus, r_minus = returns[0::2], returns[1::2]
+
+        # "Update the policy parameter theta_t: theta_{t+1} = theta_t + alpha / (N sigma_R)
+        #  sum_{i=1}^{K} [r(pi_{t,+delta_i}(s)) - r(pi_{t,-delta_i}(s))] delta_(i)"
+        theta = ars_update(theta, deltas, r_plus, r_minus, step_size=step_size, top_k=top_k)
+
+        # "Set mu_{t+1}, Sigma_{t+1} to be the mean and covariance of the states encountered
+        #  from the start of training": the iteration's training states join the statistic
+        #  after the iteration (frozen during it); evaluation rollouts never do.
+        stat.push_batch(policy_obs)
+
+        # "t = t + 1"
+        t += 1
+        # PLUMBING: the iteration's record (history, progress line) and the checkpoint.
+        after_iteration(t, theta, stat, disc, rng, rollouts=rollouts, returns=returns,
+                        disc_loss=disc_loss, expert_hat=expert_hat, policy_hat=policy_hat,
+                        policy_actions=policy_actions)
+    return theta, stat, disc
+
+
+# ---------------------------------------------------------------------------------------------
+# mu, Sigma: the normalisation s_hat = diag(Sigma)^-1/2 (s - mu), and the running statistic
+# ---------------------------------------------------------------------------------------------
+
+# Departure from the paper: Sigma is kept as its diagonal, the only part diag(Sigma)^-1/2 uses,
+# and a coordinate whose variance is below VAR_FLOOR is zeroed instead of divided by ~0: it never
+# varied, carries no information, and 1/sqrt(1e-12) would blow its noise up. (ARS's code zeroes
+# such coordinates too, at another threshold: a *standard deviation* below 1e-7, a variance
+# below 1e-14. Our floor is on the variance, at 1e-8.)
+VAR_FLOOR = 1e-8
+
+
+def normalization_scale(sigma):
+    """diag(Sigma)^-1/2 as a vector (n,): 1/sqrt(sigma) where sigma >= VAR_FLOOR, else 0."""
+    sigma = _check_variances(sigma)   # every argument check lives below the banner
+    scale = np.zeros_like(sigma)
+    usable = sigma >= VAR_FLOOR
+    scale[usable] = 1.0 / np.sqrt(sigma[usable])
+    return scale
+
+
+def normalize(states, mu, sigma):
+    """s_hat = diag(sigma)^-1/2 (s - mu) for states (m, n) or one state (n,), as float64."""
+    scale = normalization_scale(sigma)
+    states, mu = _check_normalize(states, mu, scale)
+    return (states - mu) * scale
+
+
+def mu_sigma(stat):
+    """mu_t and diag(Sigma_t) from the running statistic; before any state, Algorithm 1's
+    "Initialize: mu_0 = 0, Sigma_0 = I"."""
+    if stat.count == 0:
+        return np.zeros_like(stat.mean), np.ones_like(stat.mean)
+    return stat.mean, stat.var
+
+
+class RunningStat:
+    """Count, mean and variance per coordinate of every state pushed so far (n coordinates).
+
+    Keeps the count, the mean and M2, the sum of squared deviations from the mean (Welford); the
+    variance is M2 / count, like np.var. A batch is folded in with Chan et al.'s formula for
+    merging two sets, so states pushed in pieces give the statistics of all of them, and no sum
+    of squares that could lose precision is formed. Arrays are replaced, never changed in place.
+    """
+
+    def __init__(self, n):
+        n = _check_int("n", n, 1)
+        self.count, self.mean, self.m2 = 0, np.zeros(n), np.zeros(n)
+
+    @property
+    def var(self):
+        """Population variance per coordinate, like np.var (zeros before any state)."""
+        if self.count == 0:
+            return np.zeros_like(self.m2)
+        return self.m2 / self.count
+
+    def _combine(self, count, mean, m2):
+        """Fold in another set of `count` states with mean `mean` and M2 `m2` (Chan et al.)."""
+        if count == 0:
+            return
+        total = self.count + count
+        delta = mean - self.mean
+        self.mean = self.mean + delta * (count / total)
+        self.m2 = self.m2 + m2 + delta * delta * (self.count * count / total)
+        self.count = total
+
+    def push_batch(self, states):
+        """Add a batch of states, array (m, n); m may be 0."""
+        states = _check_array("states", states, (None, self.mean.shape[0]))
+        if states.shape[0] == 0:
+            return
+        batch_mean = states.mean(axis=0)
+        batch_m2 = ((states - batch_mean) ** 2).sum(axis=0)
+        self._combine(states.shape[0], batch_mean, batch_m2)
+
+    def merge(self, other):
+        """Fold another RunningStat of the same size into this one."""
+        _check_same_size(self, other)
+        self._combine(other.count, other.mean, other.m2)
+
+    def copy(self):
+        other = RunningStat(self.mean.shape[0])
+        other.count, other.mean, other.m2 = self.count, self.mean.copy(), self.m2.copy()
+        return other
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy: pi(s) = theta diag(Sigma)^-1/2 (s - mu), the action is the argmax
+# ---------------------------------------------------------------------------------------------
+
+class LinearPolicy:
+    """ARS V2's linear policy over p actions: scores theta diag(sigma)^-1/2 (s - mu), argmax.
+
+    theta (p, n); mu (n,), the mean state; sigma (n,), the variances (the diagonal of Sigma).
+    Ties go to the lowest action, as np.argmax. theta diag(sigma)^-1/2 and its product with mu
+    are computed once, so a step costs one matrix-vector product.
+    """
+
+    def __init__(self, theta, mu, sigma):
+        self.theta, self.mu, self.sigma = _check_policy(theta, mu, sigma)
+        self.n_actions, self.n_features = self.theta.shape              # p, n
+        self._weights = self.theta * normalization_scale(self.sigma)   # theta diag(Sigma)^-1/2
+        self._offset = self._weights @ self.mu                          # ... times mu
+
+    @classmethod
+    def initial(cls, n_actions, n_features):
+        """Algorithm 1's "Initialize: theta_0 = 0, mu_0 = 0, Sigma_0 = I": always action 0."""
+        n_actions, n_features = _check_int("n_actions", n_actions, 1), _check_int(
+            "n_features", n_features, 1)
+        return cls(np.zeros((n_actions, n_features)), np.zeros(n_features), np.ones(n_features))
+
+    def scores(self, state):
+        """The p scores of one state (n,) float64 (not checked: this is the hot path)."""
+        return self._weights @ state - self._offset
+
+    def act(self, state):
+        """The action for one state (n,) float64, a Python int."""
+        return int(np.argmax(self._weights @ state - self._offset))
+
+    def act_batch(self, states):
+        """The actions for a batch of states (m, n): int64 array (m,)."""
+        states = _check_array("states", states, (None, self.n_features))
+        return np.argmax(states @ self._weights.T - self._offset, axis=1).astype(np.int64)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts: one episode of a policy, with gymnasium's API
+# ---------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Rollout:
+    """One episode: the states acted on (T, n) float64 (not the state after the last action),
+    the actions (T,) int64, the sum of the env's rewards (recorded, never trained on), T, and
+    the last step's info dict."""
+    observations: np.ndarray
+    actions: np.ndarray
+    env_return: float
+    length: int
+    last_info: dict
+
+
+def rollout(env, policy, *, seed, max_steps=None):
+    """One episode of `policy` (with act(state) and n_features) in `env` from env.reset(seed),
+    until the env ends it or after max_steps steps; states as float64, actions as Python ints."""
+    if max_steps is not None:
+        max_steps = _check_int("max_steps", max_steps, 1)
+    n = policy.n_features
+    obs, info = env.reset(seed=None if seed is None else int(seed))
+    obs = _check_observation(obs, n)
+    observations, actions, env_return = [], [], 0.0
+    while max_steps is None or len(actions) < max_steps:
+        action = policy.act(obs)
+        observations.append(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        env_return += float(reward)
+        if terminated or truncated:
+            break
+        obs = np.asarray(obs, dtype=np.float64).reshape(n)
+    observations = _check_array("an observation of the env",
+                                np.array(observations, dtype=np.float64).reshape(-1, n), (None, n))
+    return Rollout(observations, np.array(actions, dtype=np.int64), env_return, len(actions), info)
+
+
+# ---------------------------------------------------------------------------------------------
+# The discriminator D_phi(s, a), trained with the least-squares loss; the reward -log(1 - D)
+# ---------------------------------------------------------------------------------------------
+
+# Departure from the paper: D is clipped to [REWARD_EPS, 1 - REWARD_EPS] before the reward
+# -log(1 - D) is taken, so a step's reward is always finite: at most -log(1e-6) = 13.8.
 REWARD_EPS = 1e-6
 
-# Version tag written into every saved training state.
-STATE_FORMAT = "ailrs-train-state-v1"
+
+def _sigmoid(z):
+    """1 / (1 + exp(-z)) without overflow for any finite z."""
+    e = np.exp(-np.abs(z))
+    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
+def least_squares_loss(d_exp, d_pol):
+    """L_LS = 1/2 mean_expert[(D - b)^2] + 1/2 mean_policy[(D - a)^2], the paper's targets b = 1
+    (expert) and a = 0 (policy), and its derivative in each pair's logit z, D = sigmoid(z).
+
+    d_exp (m_e,), d_pol (m_p,): D on the expert's and on the policy's pairs. Returns
+    (L, dL/dz of the expert's pairs (m_e,), dL/dz of the policy's pairs (m_p,)).
+    """
+    loss = 0.5 * np.mean((d_exp - 1.0) ** 2) + 0.5 * np.mean(d_pol ** 2)
+    # Chain rule: dL/dD times dD/dz = D (1 - D), per pair, with the 1/m of the means.
+    g_exp = (d_exp - 1.0) * d_exp * (1.0 - d_exp) / d_exp.shape[0]
+    g_pol = d_pol * d_pol * (1.0 - d_pol) / d_pol.shape[0]
+    return loss, g_exp, g_pol
+
+
+class Discriminator:
+    """D(s_hat, a) = sigmoid(w_a . s_hat + c_a): "this pair is the expert's", on normalised states.
+
+    Departure from the paper: the paper gives D no architecture. This is the simplest that can
+    say "action a fits state s" for the linear policy class: one logistic model per action, phi =
+    (w, c), all 0 at the start (D = 1/2), trained by plain gradient descent. (A logistic model of
+    [s, onehot(a)] could not: its logit u . s + v_a ranks the actions alike in every state.) And
+    where Algorithm 1 writes the gradient inside the square, (grad D - b)^2, a typo, we minimise
+    the least-squares loss itself, as the IJCNN version does.
+
+    p actions, n features; l2 >= 0 weighs a penalty l2/2 ||w||^2 (not on c). The loss on a
+    sigmoid saturates, so 0 is fine; a little stops D growing ever surer on separable data.
+    """
+
+    def __init__(self, n_actions, n_features, *, l2=0.0):
+        n_actions, n_features = _check_int("n_actions", n_actions, 1), _check_int(
+            "n_features", n_features, 1)
+        self.l2 = _check_float("l2", l2, allow_zero=True)
+        self.weights = np.zeros((n_actions, n_features))   # w_a, one row per action
+        self.bias = np.zeros(n_actions)                     # c_a
+
+    def _logits(self, states, actions):
+        """w_a . s_hat + c_a for every pair; (m,)."""
+        return (states @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
+
+    def prob(self, states, actions):
+        """D(s_hat, a) for normalised states (m, n) and int actions (m,): array (m,)."""
+        states, actions = _check_pairs(self, "", states, actions)
+        return _sigmoid(self._logits(states, actions))
+
+    def loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
+        """The loss on the expert's and the policy's pairs (normalised states (m, n), actions
+        (m,), m >= 1 each) plus l2/2 ||w||^2, and its gradient: (L, dL/dw (p, n), dL/dc (p,))."""
+        return self._loss_and_grad(*_check_disc_data(self, s_exp, a_exp, s_pol, a_pol))
+
+    def _loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
+        p = self.weights.shape[0]
+        loss, g_exp, g_pol = least_squares_loss(_sigmoid(self._logits(s_exp, a_exp)),
+                                                _sigmoid(self._logits(s_pol, a_pol)))
+        loss = loss + 0.5 * self.l2 * np.sum(self.weights ** 2)
+        grad_w, grad_c = self.l2 * self.weights, np.zeros(p)
+        for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
+            # dz_j/dw_a = s_hat_j if a_j == a else 0; dz_j/dc_a = [a_j == a].
+            per_action = np.zeros((states.shape[0], p))
+            per_action[np.arange(states.shape[0]), actions] = g
+            grad_w = grad_w + per_action.T @ states
+            grad_c = grad_c + per_action.sum(axis=0)
+        return float(loss), grad_w, grad_c
+
+    def update(self, s_exp, a_exp, s_pol, a_pol, *, steps, lr):
+        """`steps` plain gradient-descent steps of size `lr`; returns the loss after them.
+
+        Not Adam: no optimiser state to save and resume, and the loss is smooth with a bounded
+        gradient (the sigmoid saturates), so a fixed step is enough.
+        """
+        pairs = _check_disc_data(self, s_exp, a_exp, s_pol, a_pol)
+        steps, lr = _check_int("steps", steps, 0), _check_float("lr", lr)
+        for _ in range(steps):
+            _, grad_w, grad_c = self._loss_and_grad(*pairs)
+            self.weights = self.weights - lr * grad_w
+            self.bias = self.bias - lr * grad_c
+        _check_finite_disc(self)
+        return self._loss_and_grad(*pairs)[0]
+
+    def reward(self, states, actions):
+        """The policy's reward per pair, -log(1 - D(s_hat, a)), D clipped (see REWARD_EPS)."""
+        d = np.clip(self.prob(states, actions), REWARD_EPS, 1.0 - REWARD_EPS)
+        return -np.log1p(-d)
+
+    def copy(self):
+        other = Discriminator(*self.weights.shape, l2=self.l2)
+        other.weights, other.bias = self.weights.copy(), self.bias.copy()
+        return other
 
 
 # ---------------------------------------------------------------------------------------------
-# Small input checks (bad input raises ValueError naming what was wrong and what is allowed)
+# The policy update: theta_{t+1} = theta_t + alpha / (N sigma_R) sum_{i<=K} (r+ - r-) delta_(i)
 # ---------------------------------------------------------------------------------------------
+
+def top_directions(r_plus, r_minus, top_k):
+    """Indices (K,) of the K directions with the largest max(r+, r-), best first.
+
+    Departure from the paper: exactly K are kept, ties going to the lower index (a stable sort).
+    The paper does not say how; ARS's code keeps every direction above a percentile, which can
+    keep more than K when returns tie.
+    """
+    best = np.maximum(r_plus, r_minus)
+    return np.argsort(-best, kind="stable")[:top_k]
+
+
+def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
+    """theta_{t+1} from theta_t (p, n), the directions delta_i (N, p, n), the returns r+ and r-
+    (N,) of the rollouts of theta +- nu delta_i, alpha = step_size and K = top_k.
+
+    sigma_R is the standard deviation (np.std) of the 2K kept returns. If it is 0 there is no
+    direction to prefer and theta comes back unchanged (a copy). A tiny sigma_R cannot blow the
+    step up: every kept return lies within sqrt(2K) sigma_R of their mean, so
+    |r+ - r-| / sigma_R <= 2 sqrt(2K).
+    """
+    theta, deltas, r_plus, r_minus, step_size, top_k = _check_ars_update(
+        theta, deltas, r_plus, r_minus, step_size, top_k)
+    n_directions = deltas.shape[0]
+    keep = top_directions(r_plus, r_minus, top_k)
+    sigma_r = np.std(np.concatenate([r_plus[keep], r_minus[keep]]))
+    if not (np.isfinite(sigma_r) and sigma_r > 0):
+        return theta.copy()
+    # Divided by N sigma_R as Algorithm 1 writes it. ARS divides by K sigma_R (K is their b): a
+    # constant factor N/K on alpha, so an alpha tuned for ARS is N/K times too small here.
+    step = np.tensordot(r_plus[keep] - r_minus[keep], deltas[keep], axes=1)   # (p, n)
+    return theta + step_size / (n_directions * sigma_r) * step
+
+
+# =============================================================================================
+# ===== end of Algorithm 1. Below: the plumbing (checks, train, resume), the experiment ========
+# =============================================================================================
+#
+# Nothing below changes a number Algorithm 1 computes. `train` checks its arguments once,
+# resumes from a saved state, runs the rollouts in worker processes and hands the loop above
+# its `collect` and `after_iteration`. Then the resumable training state, the experiment on the
+# highway (demonstrations, the BC baseline, evaluation, the comparison) and the command line.
+
+import functools       # noqa: E402  (the plumbing's imports live with the plumbing)
+import json            # noqa: E402
+import multiprocessing  # noqa: E402
+import os              # noqa: E402
+import signal          # noqa: E402
+import sys             # noqa: E402
+import tempfile        # noqa: E402
+import time            # noqa: E402
+import zipfile         # noqa: E402
+
+# ---------------------------------------------------------------------------------------------
+# Input checks: bad input raises ValueError naming what was wrong and what is allowed
+# ---------------------------------------------------------------------------------------------
+
 
 def _check_int(name, value, low, high=None):
     """Return `value` as int if it is an integer in [low, high]; else raise ValueError."""
@@ -89,6 +466,15 @@ def _check_array(name, value, shape):
     return array
 
 
+def _check_matrix(name, value):
+    """Return `value` as a finite float64 2-D array with at least one row and column."""
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim != 2 or array.shape[0] < 1 or array.shape[1] < 1:
+        raise ValueError(f"{name} must be a 2-D array (p actions, n features); "
+                         f"got shape {array.shape}")
+    return _check_array(name, array, array.shape)
+
+
 def _check_actions(name, actions, length, n_actions):
     """Return `actions` as an int64 array (length,) with every value in [0, n_actions)."""
     actions = np.asarray(actions)
@@ -102,216 +488,58 @@ def _check_actions(name, actions, length, n_actions):
     return actions.astype(np.int64)
 
 
-# ---------------------------------------------------------------------------------------------
-# mu, Sigma: the running mean and variance of every state seen in training
-# ---------------------------------------------------------------------------------------------
-
-class RunningStat:
-    """Mean and variance of every state pushed so far, per coordinate, numerically stable.
-
-    Keeps the count, the mean and M2 = the sum of squared deviations from the mean (Welford).
-    A batch is folded in with Chan et al.'s parallel formula, which is also how two statistics
-    are merged, so pushing states in pieces or merging two halves gives the mean and variance of
-    all of them (up to rounding).
-
-    Sigma in Algorithm 1 is a covariance matrix but only its diagonal is ever used
-    (diag(Sigma)^-1/2), so only the variances are kept, as ARS does. The normalisation zeroes
-    coordinates whose variance is below bc.VAR_FLOOR instead of dividing by ~0 (see
-    bc.normalization_scale).
-
-    Args:
-        n: the number of state coordinates.
-    """
-
-    def __init__(self, n):
-        n = _check_int("n", n, 1)
-        self._count = 0
-        self._mean = np.zeros(n)
-        self._m2 = np.zeros(n)
-
-    @property
-    def count(self):
-        """Number of states pushed so far (int)."""
-        return self._count
-
-    @property
-    def mean(self):
-        """Mean state, shape (n,) (zeros before any state)."""
-        return self._mean.copy()
-
-    @property
-    def var(self):
-        """Population variance per coordinate, like np.var, shape (n,) (zeros before any state)."""
-        if self._count == 0:
-            return np.zeros_like(self._m2)
-        return self._m2 / self._count
-
-    def _combine(self, count, mean, m2):
-        """Fold in another set of `count` states with mean `mean` and M2 `m2` (Chan et al.)."""
-        if count == 0:
-            return
-        total = self._count + count
-        delta = mean - self._mean
-        self._mean = self._mean + delta * (count / total)
-        self._m2 = self._m2 + m2 + delta * delta * (self._count * count / total)
-        self._count = total
-
-    def push_batch(self, states):
-        """Add a batch of states, array (m, n); m may be 0."""
-        states = _check_array("states", states, (None, self._mean.shape[0]))
-        if states.shape[0] == 0:
-            return
-        batch_mean = states.mean(axis=0)
-        batch_m2 = ((states - batch_mean) ** 2).sum(axis=0)
-        self._combine(states.shape[0], batch_mean, batch_m2)
-
-    def push(self, state):
-        """Add one state, array (n,)."""
-        self.push_batch(np.asarray(state, dtype=np.float64)[None, :])
-
-    def merge(self, other):
-        """Fold another RunningStat of the same size into this one, in place."""
-        if not isinstance(other, RunningStat) or other._mean.shape != self._mean.shape:
-            raise ValueError(f"can only merge a RunningStat with {self._mean.shape[0]} coordinates")
-        self._combine(other._count, other._mean, other._m2)
-
-    def copy(self):
-        """An independent copy."""
-        return RunningStat.from_arrays(**self.to_arrays())
-
-    def to_arrays(self):
-        """The statistic as plain arrays, dict with keys count (int64 scalar), mean, m2 (n,)."""
-        return {"count": np.array(self._count, dtype=np.int64),
-                "mean": self._mean.copy(), "m2": self._m2.copy()}
-
-    @classmethod
-    def from_arrays(cls, count, mean, m2):
-        """Rebuild a RunningStat from `to_arrays()`' count, mean and m2; bad values: ValueError."""
-        mean = _check_array("mean", mean, (None,))
-        m2 = _check_array("m2", m2, mean.shape)
-        count = np.asarray(count)
-        if count.shape != () or not np.issubdtype(count.dtype, np.integer) or count < 0:
-            raise ValueError(f"count must be an integer scalar >= 0; got {count!r}")
-        if np.any(m2 < 0):
-            raise ValueError("m2 (sums of squared deviations) must be >= 0")
-        stat = cls(mean.shape[0])
-        stat._count, stat._mean, stat._m2 = int(count), mean.copy(), m2.copy()
-        return stat
+def _check_same_size(stat, other):
+    """ValueError unless `other` is a RunningStat of the same size as `stat`."""
+    if not isinstance(other, RunningStat) or other.mean.shape != stat.mean.shape:
+        raise ValueError(f"can only merge a RunningStat with {stat.mean.shape[0]} coordinates")
 
 
-# ---------------------------------------------------------------------------------------------
-# The policy: pi(s) = theta diag(Sigma)^-1/2 (s - mu), act = argmax
-# ---------------------------------------------------------------------------------------------
-
-class LinearPolicy:
-    """The linear policy of ARS V2 and AILRS over p discrete actions.
-
-    scores(s) = theta diag(sigma)^-1/2 (s - mu), a vector of p scores; the action is their argmax
-    (ties go to the lowest index, as np.argmax does). Coordinates whose variance is below
-    bc.VAR_FLOOR are zeroed by the normalisation.
-
-    theta diag(sigma)^-1/2 and its product with mu are computed once when the policy is made,
-    so a step costs one matrix-vector product.
-
-    Args:
-        theta: array (p, n), p actions, n state coordinates.
-        mu: array (n,), the mean state.
-        sigma: array (n,), the variance of every coordinate (the diagonal of Sigma), >= 0.
-    """
-
-    def __init__(self, theta, mu, sigma):
-        theta = np.asarray(theta, dtype=np.float64)
-        if theta.ndim != 2 or theta.shape[0] < 1 or theta.shape[1] < 1:
-            raise ValueError(f"theta must be a 2-D array (p actions, n features); "
-                             f"got shape {theta.shape}")
-        self.theta = _check_array("theta", theta, theta.shape).copy()
-        self.mu = _check_array("mu", mu, (theta.shape[1],)).copy()
-        self.sigma = _check_array("sigma", sigma, (theta.shape[1],)).copy()
-        self._weights = self.theta * normalization_scale(self.sigma)   # theta diag(Sigma)^-1/2
-        self._offset = self._weights @ self.mu                          # ... times mu
-
-    @classmethod
-    def initial(cls, n_actions, n_features):
-        """Algorithm 1's Initialize: theta_0 = 0, mu_0 = 0, Sigma_0 = I.
-
-        With theta = 0 every score is 0 and the argmax is action 0, so the untrained policy
-        always picks action 0.
-        """
-        n_actions = _check_int("n_actions", n_actions, 1)
-        n_features = _check_int("n_features", n_features, 1)
-        return cls(np.zeros((n_actions, n_features)), np.zeros(n_features), np.ones(n_features))
-
-    @property
-    def n_actions(self):
-        """p, the number of actions."""
-        return self.theta.shape[0]
-
-    @property
-    def n_features(self):
-        """n, the size of a state."""
-        return self.theta.shape[1]
-
-    def normalize(self, states):
-        """diag(sigma)^-1/2 (s - mu) for a batch of states (m, n) (or one state (n,))."""
-        return normalize(states, self.mu, self.sigma)
-
-    def scores(self, state):
-        """The p scores of one state, array (n,) float64 (not checked: this is the hot path)."""
-        return self._weights @ state - self._offset
-
-    def act(self, state):
-        """The action for one state, array (n,) float64: argmax of the scores, a Python int."""
-        return int(np.argmax(self._weights @ state - self._offset))
-
-    def act_batch(self, states):
-        """The actions for a batch of states (m, n): int64 array (m,)."""
-        states = _check_array("states", states, (None, self.n_features))
-        return np.argmax(states @ self._weights.T - self._offset, axis=1).astype(np.int64)
+def _check_finite_disc(disc):
+    """FloatingPointError if the discriminator's parameters are no longer finite."""
+    if not (np.all(np.isfinite(disc.weights)) and np.all(np.isfinite(disc.bias))):
+        raise FloatingPointError("discriminator parameters became NaN or inf")
 
 
-# ---------------------------------------------------------------------------------------------
-# The policy update of Algorithm 1 (ARS V2-t)
-# ---------------------------------------------------------------------------------------------
-
-def top_directions(r_plus, r_minus, top_k):
-    """Indices of the K directions with the largest max(r+, r-), best first.
-
-    Exactly K are kept: ties go to the lower index (a stable sort). ARS's code keeps every
-    direction above a percentile, which can keep more than K on ties.
-
-    Args:
-        r_plus, r_minus: arrays (N,), the returns of the rollouts with theta + nu delta_i and
-            theta - nu delta_i.
-        top_k: K, 1 <= K <= N.
-
-    Returns:
-        int array (K,).
-    """
-    best = np.maximum(r_plus, r_minus)
-    return np.argsort(-best, kind="stable")[:top_k]
+def _check_observation(obs, n):
+    """The env's first observation as a float64 vector of the policy's size n."""
+    obs = np.asarray(obs, dtype=np.float64).reshape(-1)
+    if obs.shape != (n,):
+        raise ValueError(f"the env's observation has {obs.size} values; the policy expects {n}")
+    return obs
 
 
-def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
-    """One ARS step: theta + alpha / (N sigma_R) sum_{i <= K} (r+_(i) - r-_(i)) delta_(i).
+def _check_variances(sigma):
+    """sigma as a float64 vector of finite variances >= 0 (for `normalization_scale`)."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    if sigma.ndim != 1:
+        raise ValueError(f"sigma must be a vector of variances, shape (n,); "
+                         f"got shape {sigma.shape}")
+    if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+        raise ValueError("sigma (variances) must be finite and >= 0")
+    return sigma
 
-    The K directions with the largest max(r+, r-) are kept (`top_directions`); sigma_R is the
-    standard deviation (np.std) of their 2K returns. If sigma_R is 0 (all kept returns equal)
-    there is no direction to prefer, and theta is returned unchanged (a copy).
 
-    The step cannot blow up for a tiny sigma_R: every kept return is within sqrt(2K) sigma_R of
-    their mean, so |r+ - r-| / sigma_R <= 2 sqrt(2K).
+def _check_normalize(states, mu, scale):
+    """states and mu as float64 arrays that fit a normalisation scale of shape (n,)."""
+    states = np.asarray(states, dtype=np.float64)
+    mu = np.asarray(mu, dtype=np.float64)
+    if mu.shape != scale.shape:
+        raise ValueError(f"mu must have shape {scale.shape} like sigma; got {mu.shape}")
+    if states.shape[-1:] != mu.shape:
+        raise ValueError(f"states must have {mu.shape[0]} coordinates; got shape {states.shape}")
+    return states, mu
 
-    Args:
-        theta: array (p, n), the current theta_t.
-        deltas: array (N, p, n), the sampled directions delta_i.
-        r_plus: array (N,), r(pi_{t,+delta_i}).
-        r_minus: array (N,), r(pi_{t,-delta_i}).
-        step_size: alpha > 0.
-        top_k: K, the number of directions used, 1 <= K <= N.
 
-    Returns:
-        theta_{t+1}, a new array (p, n).
-    """
+def _check_policy(theta, mu, sigma):
+    """theta (p, n), mu (n,), sigma (n,) as finite float64 copies (for `LinearPolicy`)."""
+    theta = _check_matrix("theta", theta).copy()
+    mu = _check_array("mu", mu, (theta.shape[1],)).copy()
+    sigma = _check_array("sigma", sigma, (theta.shape[1],)).copy()
+    return theta, mu, sigma
+
+
+def _check_ars_update(theta, deltas, r_plus, r_minus, step_size, top_k):
+    """The arguments of `ars_update`, checked and converted."""
     theta = np.asarray(theta, dtype=np.float64)
     if theta.ndim != 2:
         raise ValueError(f"theta must be a 2-D array (p, n); got shape {theta.shape}")
@@ -324,249 +552,237 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
     r_minus = _check_array("r_minus", r_minus, (n_directions,))
     step_size = _check_float("step_size", step_size)
     top_k = _check_int("top_k", top_k, 1, n_directions)
+    return theta, deltas, r_plus, r_minus, step_size, top_k
 
-    keep = top_directions(r_plus, r_minus, top_k)
-    sigma_r = np.std(np.concatenate([r_plus[keep], r_minus[keep]]))
-    if not (np.isfinite(sigma_r) and sigma_r > 0):
-        return theta.copy()
-    # Divided by N sigma_R, as Algorithm 1 writes. ARS (Mania et al.) divides by K (their b)
-    # sigma_R instead: a constant factor N/K on alpha, so an alpha tuned for ARS is N/K times
-    # too small here.
-    step = np.tensordot(r_plus[keep] - r_minus[keep], deltas[keep], axes=1)   # (p, n)
-    return theta + step_size / (n_directions * sigma_r) * step
+
+def _check_pairs(disc, name, states, actions):
+    """Normalised states (m, n) and actions (m,) that fit the discriminator `disc`."""
+    states = _check_array(f"{name} states", states, (None, disc.weights.shape[1]))
+    actions = _check_actions(f"{name} actions", actions, states.shape[0], disc.weights.shape[0])
+    return states, actions
+
+
+def _check_disc_data(disc, s_exp, a_exp, s_pol, a_pol):
+    """The expert's and the policy's pairs for the discriminator, at least one of each."""
+    s_exp, a_exp = _check_pairs(disc, "expert", s_exp, a_exp)
+    s_pol, a_pol = _check_pairs(disc, "policy", s_pol, a_pol)
+    if s_exp.shape[0] == 0 or s_pol.shape[0] == 0:
+        raise ValueError("the discriminator needs at least one expert pair and one policy pair")
+    return s_exp, a_exp, s_pol, a_pol
+
+
+def _check_demos(demos, n_actions, n_features=None):
+    """Validate demonstrations; return float64 observations (T, n) and int64 actions (T,).
+
+    demos: a pair (observations, actions) or an object with .observations and .actions.
+    n_features: the env's observation size, or None to accept any.
+    """
+    if isinstance(demos, (tuple, list)) and len(demos) == 2:
+        observations, actions = demos
+    elif hasattr(demos, "observations") and hasattr(demos, "actions"):
+        observations, actions = demos.observations, demos.actions
+    else:
+        raise ValueError("demos must be a pair (observations, actions) or an object with "
+                         ".observations and .actions")
+    observations = np.asarray(observations)
+    if not np.issubdtype(observations.dtype, np.number):
+        raise ValueError(f"demo observations must be numbers; got dtype {observations.dtype}")
+    if observations.ndim != 2 or observations.shape[0] < 1 or observations.shape[1] < 1:
+        raise ValueError(f"demo observations must be a non-empty array (T, n); "
+                         f"got shape {observations.shape}")
+    if n_features is not None and observations.shape[1] != n_features:
+        raise ValueError(f"demo observations have {observations.shape[1]} values per state; the "
+                         f"env's observations have {n_features}")
+    observations = _check_array("demo observations", observations, observations.shape)
+    actions = _check_actions("demo actions", actions, observations.shape[0], n_actions)
+    return observations, actions
 
 
 # ---------------------------------------------------------------------------------------------
-# The discriminator D_phi(s, a)
+# train: Algorithm 1 with checked arguments, resume and worker processes
 # ---------------------------------------------------------------------------------------------
 
-def _sigmoid(z):
-    """1 / (1 + exp(-z)) without overflow for any finite z."""
-    e = np.exp(-np.abs(z))
-    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
+          workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, max_steps=None, callback=None,
+          state=None):
+    """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
 
+    Works with any environment with gymnasium's API and a discrete action space
+    (env.action_space.n actions, env.observation_space.shape observations, flattened). The env's
+    own reward is never used for training; its sum is only recorded (env_return_mean).
 
-class Discriminator:
-    """Logistic model of "this state-action pair is the expert's": D(s_hat, a) in (0, 1).
-
-    D(s_hat, a) = sigmoid(w_a . s_hat + c_a): one weight vector w_a and one bias c_a per action,
-    on the normalised state s_hat. phi = (w, c). All parameters start at 0, so D = 0.5 everywhere.
-
-    Why not one logistic model of the plain concatenation [s, onehot(a)]: its logit would be
-    u . s + v_a, a score of the state plus a bias per action. Whether action a is more
-    expert-like than action b would then be the same in every state, so it could not tell
-    whether an action fits a state, which is all imitation needs.
-
-    The paper gives no architecture for D; this is the simplest that can express "action a fits
-    state s" for the linear policy class.
+    The result depends only on the arguments and `seed` (not on `workers`), provided
+    env.reset(seed=s) fully determines an episode, as gymnasium's API intends.
 
     Args:
-        n_actions: p.
-        n_features: n, the size of a state.
-        l2: weight of an L2 penalty l2/2 ||w||^2 on the weights (not the biases), >= 0. The
-            least-squares loss on a sigmoid already saturates, so 0 (the default) is fine; a
-            little stops D from growing ever more certain on separable data.
-    """
-
-    def __init__(self, n_actions, n_features, *, l2=0.0):
-        n_actions = _check_int("n_actions", n_actions, 1)
-        n_features = _check_int("n_features", n_features, 1)
-        self.l2 = _check_float("l2", l2, allow_zero=True)
-        self.weights = np.zeros((n_actions, n_features))   # w_a, one row per action
-        self.bias = np.zeros(n_actions)                     # c_a
-
-    def _check_pairs(self, name, states, actions):
-        """Validate normalised states (m, n) and actions (m,); return them as arrays."""
-        states = _check_array(f"{name} states", states, (None, self.weights.shape[1]))
-        actions = _check_actions(f"{name} actions", actions, states.shape[0], self.weights.shape[0])
-        return states, actions
-
-    def _logits(self, states, actions):
-        """w_a . s_hat + c_a for every pair; (m,)."""
-        return (states @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
-
-    def prob(self, states, actions):
-        """D(s_hat, a) for every pair.
-
-        Args:
-            states: array (m, n) of normalised states.
-            actions: int array (m,).
-
-        Returns:
-            array (m,) in [0, 1] (exactly 0 or 1 only when a logit is beyond about +-37).
-        """
-        states, actions = self._check_pairs("", states, actions)
-        return _sigmoid(self._logits(states, actions))
-
-    def _loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
-        """`loss_and_grad` without the input checks."""
-        p = self.weights.shape[0]
-        d_exp = _sigmoid(self._logits(s_exp, a_exp))
-        d_pol = _sigmoid(self._logits(s_pol, a_pol))
-        loss = (0.5 * np.mean((d_exp - 1.0) ** 2) + 0.5 * np.mean(d_pol ** 2)
-                + 0.5 * self.l2 * np.sum(self.weights ** 2))
-        # Chain rule: dL/dD times dD/dz = D (1 - D), per pair, with the 1/m of the means.
-        g_exp = (d_exp - 1.0) * d_exp * (1.0 - d_exp) / d_exp.shape[0]
-        g_pol = d_pol * d_pol * (1.0 - d_pol) / d_pol.shape[0]
-        grad_w = self.l2 * self.weights
-        grad_c = np.zeros(p)
-        for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
-            # dz_j/dw_a = s_hat_j if a_j == a else 0; dz_j/dc_a = [a_j == a].
-            per_action = np.zeros((states.shape[0], p))
-            per_action[np.arange(states.shape[0]), actions] = g
-            grad_w = grad_w + per_action.T @ states
-            grad_c = grad_c + per_action.sum(axis=0)
-        return float(loss), grad_w, grad_c
-
-    def loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
-        """The least-squares GAN loss and its gradient in (w, c).
-
-        L = 1/2 mean_expert[(D - b)^2] + 1/2 mean_policy[(D - a)^2] + l2/2 ||w||^2
-        with the paper's targets b = 1 (expert) and a = 0 (policy).
-
-        (Algorithm 1 writes the gradient inside the square, (grad D - b)^2: a typo. The loss
-        minimised here is the least-squares loss itself, as in the IJCNN version of the paper.)
-
-        Args:
-            s_exp, a_exp: the expert's normalised states (m_e, n) and actions (m_e,), m_e >= 1.
-            s_pol, a_pol: the policy's normalised states (m_p, n) and actions (m_p,), m_p >= 1.
-
-        Returns:
-            (loss, grad_weights (p, n), grad_bias (p,)).
-        """
-        s_exp, a_exp = self._check_pairs("expert", s_exp, a_exp)
-        s_pol, a_pol = self._check_pairs("policy", s_pol, a_pol)
-        if s_exp.shape[0] == 0 or s_pol.shape[0] == 0:
-            raise ValueError("the discriminator needs at least one expert pair and one policy pair")
-        return self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)
-
-    def update(self, s_exp, a_exp, s_pol, a_pol, *, steps, lr):
-        """Plain gradient descent on the least-squares loss; returns the loss after the steps.
-
-        Plain gradient descent (not Adam): no optimiser state to save and resume, and the loss is
-        smooth with a bounded gradient (the sigmoid saturates), so a fixed step is enough.
-
-        Args:
-            s_exp, a_exp, s_pol, a_pol: as in `loss_and_grad`.
-            steps: number of gradient steps, >= 0.
-            lr: step size, > 0.
-
-        Returns:
-            float, the loss at the updated parameters.
-        """
-        s_exp, a_exp = self._check_pairs("expert", s_exp, a_exp)
-        s_pol, a_pol = self._check_pairs("policy", s_pol, a_pol)
-        if s_exp.shape[0] == 0 or s_pol.shape[0] == 0:
-            raise ValueError("the discriminator needs at least one expert pair and one policy pair")
-        steps = _check_int("steps", steps, 0)
-        lr = _check_float("lr", lr)
-        for _ in range(steps):
-            _, grad_w, grad_c = self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)
-            self.weights = self.weights - lr * grad_w
-            self.bias = self.bias - lr * grad_c
-        if not (np.all(np.isfinite(self.weights)) and np.all(np.isfinite(self.bias))):
-            raise FloatingPointError("discriminator parameters became NaN or inf")
-        return self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)[0]
-
-    def reward(self, states, actions):
-        """The policy's reward per pair: -log(1 - D(s_hat, a)), D clipped to [eps, 1 - eps].
-
-        Args:
-            states: array (m, n) of normalised states; actions: int array (m,).
-
-        Returns:
-            array (m,), finite, in [-log(1 - eps), -log(eps)] with eps = REWARD_EPS.
-        """
-        d = np.clip(self.prob(states, actions), REWARD_EPS, 1.0 - REWARD_EPS)
-        return -np.log1p(-d)
-
-    def copy(self):
-        """An independent copy."""
-        return Discriminator.from_arrays(**self.to_arrays())
-
-    def to_arrays(self):
-        """The parameters as plain arrays: dict with keys weights (p, n), bias (p,), l2 (scalar)."""
-        return {"weights": self.weights.copy(), "bias": self.bias.copy(),
-                "l2": np.array(self.l2)}
-
-    @classmethod
-    def from_arrays(cls, weights, bias, l2):
-        """Rebuild a Discriminator from `to_arrays()`' weights, bias, l2; bad values: ValueError."""
-        weights = np.asarray(weights, dtype=np.float64)
-        if weights.ndim != 2:
-            raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
-        disc = cls(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)))
-        disc.weights = _check_array("weights", weights, weights.shape).copy()
-        disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
-        return disc
-
-
-# ---------------------------------------------------------------------------------------------
-# Rollouts
-# ---------------------------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class Rollout:
-    """One episode of a policy in an environment.
-
-    Attributes:
-        observations: array (T, n) float64, the states the policy acted on (the state after the
-            last action is not included).
-        actions: int64 array (T,), the action taken in each of those states.
-        env_return: sum of the environment's rewards. AILRS never trains on it: evaluation only.
-        length: T, the number of steps.
-        last_info: the info dict of the last step.
-    """
-    observations: np.ndarray
-    actions: np.ndarray
-    env_return: float
-    length: int
-    last_info: dict
-
-
-def rollout(env, policy, *, seed, max_steps=None):
-    """Run one episode of `policy` in `env` with gymnasium's API.
-
-    env.reset(seed=seed) -> (obs, info), then env.step(action) -> (obs, reward, terminated,
-    truncated, info) until terminated or truncated, or after max_steps steps. Observations are
-    flattened to float64 vectors; actions are passed to the env as plain Python ints.
-
-    Args:
-        env: an environment with gymnasium's reset/step API.
-        policy: anything with `act(state) -> int` and `n_features`, e.g. a LinearPolicy.
-        seed: the seed for env.reset (an int, or None to let the env continue its own stream).
-        max_steps: stop after this many steps (>= 1), or None to run until the env ends the
-            episode (the env must then end it).
+        env: an environment, or a zero-argument callable that makes one. With workers > 1 each
+            worker process owns its own env: made by calling the maker in the worker, or a copy
+            of the instance (pickled, or inherited on fork). The maker (or instance) must be
+            picklable where the multiprocessing start method is not fork.
+        demos: the expert's demonstrations: a pair (observations (T, n), actions (T,)) or an
+            object with .observations and .actions.
+        iters: the total number of iterations to reach (t goes up to iters). When resuming from
+            `state`, only the iterations from state.iteration to iters are run.
+        n_directions: N, random directions sampled per iteration (2N rollouts).
+        top_k: K, directions used in the update, 1 <= K <= N.
+        step_size: alpha, the ARS step size (divided by N sigma_R, see `ars_update`).
+        noise: nu, the scale of the perturbations theta +- nu delta_i.
+        seed: the one seed every random draw derives from (directions and env seeds).
+        workers: processes that run the rollouts; 1 runs them in this process. The result is
+            bit-identical for any number.
+        disc_steps: gradient steps on the discriminator per iteration.
+        disc_lr: the discriminator's gradient-descent step size. The curvature of its loss grows
+            with the largest eigenvalue of the normalised states' second moment, so with many
+            strongly correlated features a smaller step may be needed.
+        disc_l2: L2 weight on the discriminator's weights (see Discriminator).
+        max_steps: cap on the length of a training rollout, or None to let the env end episodes.
+        callback: called as callback(state, record) after every iteration, with a TrainState
+            snapshot that training never changes afterwards (save it to checkpoint; keep the
+            last one to survive Ctrl-C) and that iteration's history record.
+        state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
+            the same hyperparameters, and is not modified.
 
     Returns:
-        a Rollout.
+        (policy, history): the LinearPolicy(theta_T, mu_T, Sigma_T), and the list of one dict
+        per iteration (from the first iteration of the run, including resumed ones) with keys
+        iteration, d_expert, d_policy, reward_mean, reward_max, disc_loss, sigma_r,
+        episode_length_mean, env_return_mean, info_mean (the mean of each numeric entry of the
+        rollouts' last info dicts), states_seen, theta_norm, seconds.
+
+    Raises:
+        ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
+        stopped; the last TrainState handed to `callback` is consistent.
     """
-    if max_steps is not None:
-        max_steps = _check_int("max_steps", max_steps, 1)
-    n = policy.n_features
-    obs, info = env.reset(seed=None if seed is None else int(seed))
-    obs = np.asarray(obs, dtype=np.float64).reshape(-1)
-    if obs.shape != (n,):
-        raise ValueError(f"the env's observation has {obs.size} values; the policy expects {n}")
-    observations, actions, env_return = [], [], 0.0
-    while max_steps is None or len(actions) < max_steps:
-        action = policy.act(obs)
-        observations.append(obs)
-        actions.append(action)
-        obs, reward, terminated, truncated, info = env.step(action)
-        env_return += float(reward)
-        if terminated or truncated:
-            break
-        obs = np.asarray(obs, dtype=np.float64).reshape(n)
-    observations = np.array(observations, dtype=np.float64).reshape(len(actions), n)
-    if not np.all(np.isfinite(observations)):
-        raise ValueError("the env returned an observation with NaN or inf")
-    return Rollout(observations, np.array(actions, dtype=np.int64), env_return, len(actions), info)
+    iters = _check_int("iters", iters, 0)
+    config = _check_train_config(n_directions=n_directions, top_k=top_k, step_size=step_size,
+                                 noise=noise, seed=seed, disc_steps=disc_steps, disc_lr=disc_lr,
+                                 disc_l2=disc_l2, max_steps=max_steps)
+    workers = _check_int("workers", workers, 1)
+    if callback is not None and not callable(callback):
+        raise ValueError("callback must be None or callable as callback(state, record)")
+
+    env_instance, made_here = _resolve_env(env)
+    pool = None
+    try:
+        n_actions, n_features = _env_sizes(env_instance)    # p, n
+        demo_obs, demo_actions = _check_demos(demos, n_actions, n_features)
+        if state is None:
+            t, history = 0, []
+            theta, stat, disc, rng = initialize(n_actions, n_features, seed=config["seed"],
+                                                disc_l2=config["disc_l2"])
+        else:
+            t, theta, stat, disc, rng, history = _resumed(state, config, n_actions, n_features,
+                                                          iters)
+        if workers > 1 and t < iters:
+            pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
+        collect = functools.partial(_collect, env_instance, pool, config["max_steps"])
+        record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
+        theta, stat, disc = algorithm_1(
+            collect, demo_obs, demo_actions, t, theta, stat, disc, rng, iters=iters,
+            n_directions=config["n_directions"], top_k=config["top_k"],
+            step_size=config["step_size"], noise=config["noise"],
+            disc_steps=config["disc_steps"], disc_lr=config["disc_lr"], after_iteration=record)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        if made_here and hasattr(env_instance, "close"):
+            env_instance.close()
+
+    return LinearPolicy(theta, *mu_sigma(stat)), record.history
 
 
-# Worker processes each own one environment, made (or unpickled) once in `_init_worker`. This
-# global is assigned only inside worker processes, never in the parent and never at import.
+def _check_train_config(*, n_directions, top_k, step_size, noise, seed, disc_steps, disc_lr,
+                        disc_l2, max_steps):
+    """The hyperparameters a run keeps (and a resumed run must repeat), checked, as a dict."""
+    n_directions = _check_int("n_directions", n_directions, 1)
+    config = {"n_directions": n_directions, "top_k": _check_int("top_k", top_k, 1, n_directions),
+              "step_size": _check_float("step_size", step_size),
+              "noise": _check_float("noise", noise), "seed": _check_int("seed", seed, 0),
+              "disc_steps": _check_int("disc_steps", disc_steps, 0),
+              "disc_lr": _check_float("disc_lr", disc_lr),
+              "disc_l2": _check_float("disc_l2", disc_l2, allow_zero=True),
+              "max_steps": None if max_steps is None else _check_int("max_steps", max_steps, 1)}
+    return config
+
+
+def _resumed(state, config, n_actions, n_features, iters):
+    """(t, theta, stat, disc, rng, history) to continue from a TrainState, which is not changed."""
+    if not isinstance(state, TrainState):
+        raise ValueError(f"state must be a TrainState or None; got {type(state).__name__}")
+    differing = sorted(key for key in set(config) | set(state.config)
+                       if config.get(key) != state.config.get(key))
+    if differing:
+        raise ValueError(f"state comes from a run with other hyperparameters: {differing} "
+                         "differ; resume with the same ones")
+    if np.shape(state.theta) != (n_actions, n_features):
+        raise ValueError(f"state's theta has shape {np.shape(state.theta)}; this env needs "
+                         f"{(n_actions, n_features)}")
+    if state.iteration > iters:
+        raise ValueError(f"state is at iteration {state.iteration}, past iters={iters}")
+    return (state.iteration, np.array(state.theta, dtype=np.float64), state.stat.copy(),
+            state.disc.copy(), _generator_from_state(state.rng_state), list(state.history))
+
+
+def _info_means(rollouts):
+    """Mean over rollouts of each numeric entry of their last info dict (e.g. the highway's
+    speed and counters), for progress reports; non-numeric entries are left out."""
+    keys = [k for k, v in rollouts[0].last_info.items()
+            if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
+    return {k: float(np.mean([float(r.last_info.get(k, np.nan)) for r in rollouts]))
+            for k in keys}
+
+
+class _IterationRecorder:
+    """`after_iteration` for `algorithm_1`: appends the iteration's record to the history and
+    hands a TrainState snapshot and the record to the user's callback."""
+
+    def __init__(self, history, demo_obs, demo_actions, config, callback):
+        self.history, self.config, self.callback = history, config, callback
+        self.demo_obs, self.demo_actions = demo_obs, demo_actions
+        self.started = time.perf_counter()
+
+    def __call__(self, t, theta, stat, disc, rng, *, rollouts, returns, disc_loss, expert_hat,
+                 policy_hat, policy_actions):
+        if not np.all(np.isfinite(theta)):
+            raise FloatingPointError("theta became NaN or inf")
+        r_plus, r_minus = returns[0::2], returns[1::2]
+        keep = top_directions(r_plus, r_minus, self.config["top_k"])
+        record = {
+            "iteration": t - 1,
+            "d_expert": float(np.mean(disc.prob(expert_hat, self.demo_actions))),
+            "d_policy": float(np.mean(disc.prob(policy_hat, policy_actions))),
+            "reward_mean": float(np.mean(returns)),
+            "reward_max": float(np.max(returns)),
+            "disc_loss": float(disc_loss),
+            "sigma_r": float(np.std(np.concatenate([r_plus[keep], r_minus[keep]]))),
+            "episode_length_mean": float(np.mean([r.length for r in rollouts])),
+            "env_return_mean": float(np.mean([r.env_return for r in rollouts])),
+            "info_mean": _info_means(rollouts),
+            "states_seen": int(stat.count),
+            "theta_norm": float(np.linalg.norm(theta)),
+            "seconds": time.perf_counter() - self.started,
+        }
+        self.history.append(record)
+        if self.callback is not None:
+            snapshot = TrainState(t, theta.copy(), stat.copy(), disc.copy(),
+                                  rng.bit_generator.state, list(self.history), dict(self.config))
+            self.callback(snapshot, record)
+        self.started = time.perf_counter()
+
+
+# The rollouts of an iteration, in this process or in worker processes. Each worker owns one
+# environment, made (or unpickled) once in `_init_worker`; this global is assigned only inside
+# worker processes, never in the parent and never at import.
 _worker_env = None
+
+
+def _collect(env, pool, max_steps, thetas, mu, sigma, seeds):
+    """`collect` for `algorithm_1`: one Rollout per (theta, env seed), in order."""
+    tasks = [(theta, mu, sigma, seed, max_steps) for theta, seed in zip(thetas, seeds)]
+    if pool is None:
+        return [_run_task(env, task) for task in tasks]
+    return pool.map(_run_task_in_worker, tasks)
 
 
 def _init_worker(env):
@@ -622,6 +838,10 @@ def _env_sizes(env):
 # The training state: everything needed to continue a run exactly where it stopped
 # ---------------------------------------------------------------------------------------------
 
+# Version tag written into every saved training state.
+STATE_FORMAT = "ailrs-train-state-v1"
+
+
 @dataclasses.dataclass
 class TrainState:
     """Everything `train` needs to continue a run bit-identically.
@@ -645,17 +865,26 @@ class TrainState:
 
     def policy(self):
         """The current policy: LinearPolicy(theta_t, mu_t, Sigma_t)."""
-        return LinearPolicy(self.theta, *_mu_sigma(self.stat))
+        return LinearPolicy(self.theta, *mu_sigma(self.stat))
 
 
-def _mu_sigma(stat):
-    """mu_t, Sigma_t from the running statistic.
-
-    Before any state is seen: Algorithm 1's Initialize, mu_0 = 0, Sigma_0 = I.
-    """
-    if stat.count == 0:
-        return np.zeros_like(stat.mean), np.ones_like(stat.mean)
-    return stat.mean, stat.var
+def write_atomic(path, write):
+    """Write a file atomically: ``write(f)`` fills a temp file in the same folder (binary mode),
+    which is synced and renamed over ``path``, so ``path`` always holds either the old file or the
+    complete new one, even if the process dies while writing."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def _json_array(value):
@@ -664,12 +893,10 @@ def _json_array(value):
 
 
 def save_state(path, state):
-    """Write a TrainState to one .npz file, atomically.
+    """Write a TrainState to one .npz file, atomically (see `write_atomic`).
 
-    The file is first written to a temporary file in the same folder, then moved over `path`
-    with os.replace, so `path` always holds either the old state or the complete new one, even
-    if the process dies while writing. Only plain numeric arrays are stored (the generator state,
-    the history and the config as JSON text in uint8 arrays), so loading needs no pickle.
+    Only plain numeric arrays are stored (the generator state, the history and the config as
+    JSON text in uint8 arrays), so loading needs no pickle.
 
     Args:
         path: the file to write (written as given; no ".npz" is appended).
@@ -677,13 +904,14 @@ def save_state(path, state):
     """
     if not isinstance(state, TrainState):
         raise ValueError(f"state must be a TrainState; got {type(state).__name__}")
-    stat, disc = state.stat.to_arrays(), state.disc.to_arrays()
     arrays = {
         "format": _json_array(STATE_FORMAT),
         "iteration": np.array(state.iteration, dtype=np.int64),
         "theta": np.asarray(state.theta, dtype=np.float64),
-        "stat_count": stat["count"], "stat_mean": stat["mean"], "stat_m2": stat["m2"],
-        "disc_weights": disc["weights"], "disc_bias": disc["bias"], "disc_l2": disc["l2"],
+        "stat_count": np.array(state.stat.count, dtype=np.int64),
+        "stat_mean": state.stat.mean.copy(), "stat_m2": state.stat.m2.copy(),
+        "disc_weights": state.disc.weights.copy(), "disc_bias": state.disc.bias.copy(),
+        "disc_l2": np.array(state.disc.l2),
         "rng_state": _json_array(state.rng_state),
         "history": _json_array(state.history),
         "config": _json_array(state.config),
@@ -691,14 +919,33 @@ def save_state(path, state):
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
+def _stat_from_arrays(count, mean, m2):
+    """A RunningStat from its saved count, mean and M2; bad values: ValueError."""
+    mean = _check_array("mean", mean, (None,))
+    m2 = _check_array("m2", m2, mean.shape)
+    count = np.asarray(count)
+    if count.shape != () or not np.issubdtype(count.dtype, np.integer) or count < 0:
+        raise ValueError(f"count must be an integer scalar >= 0; got {count!r}")
+    if np.any(m2 < 0):
+        raise ValueError("m2 (sums of squared deviations) must be >= 0")
+    stat = RunningStat(mean.shape[0])
+    stat.count, stat.mean, stat.m2 = int(count), mean.copy(), m2.copy()
+    return stat
+
+
+def _disc_from_arrays(weights, bias, l2):
+    """A Discriminator from its saved weights, bias and l2; bad values: ValueError."""
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.ndim != 2:
+        raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
+    disc = Discriminator(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)))
+    disc.weights = _check_array("weights", weights, weights.shape).copy()
+    disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
+    return disc
+
+
 def load_state(path):
     """Read a TrainState written by `save_state`.
-
-    Args:
-        path: the .npz file.
-
-    Returns:
-        a TrainState.
 
     Raises:
         FileNotFoundError: if there is no such file.
@@ -726,9 +973,8 @@ def load_state(path):
         if theta.ndim != 2:
             raise ValueError(f"theta must be 2-D; got shape {theta.shape}")
         theta = _check_array("theta", theta, theta.shape)
-        stat = RunningStat.from_arrays(arrays["stat_count"], arrays["stat_mean"], arrays["stat_m2"])
-        disc = Discriminator.from_arrays(arrays["disc_weights"], arrays["disc_bias"],
-                                         arrays["disc_l2"])
+        stat = _stat_from_arrays(arrays["stat_count"], arrays["stat_mean"], arrays["stat_m2"])
+        disc = _disc_from_arrays(arrays["disc_weights"], arrays["disc_bias"], arrays["disc_l2"])
         if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
             raise ValueError("theta, the running statistic and the discriminator disagree in size")
         history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
@@ -759,246 +1005,13 @@ def _generator_from_state(rng_state):
     return rng
 
 
-# ---------------------------------------------------------------------------------------------
-# Algorithm 1: the training loop
-# ---------------------------------------------------------------------------------------------
-
-def _check_demos(demos, n_actions, n_features):
-    """Validate demonstrations; return float64 observations (T, n) and int64 actions (T,)."""
-    if isinstance(demos, (tuple, list)) and len(demos) == 2:
-        observations, actions = demos
-    elif hasattr(demos, "observations") and hasattr(demos, "actions"):
-        observations, actions = demos.observations, demos.actions
-    else:
-        raise ValueError("demos must be a pair (observations, actions) or an object with "
-                         ".observations and .actions")
-    observations = np.asarray(observations)
-    if not np.issubdtype(observations.dtype, np.number):
-        raise ValueError(f"demo observations must be numbers; got dtype {observations.dtype}")
-    if observations.ndim != 2 or observations.shape[0] < 1:
-        raise ValueError(f"demo observations must be a non-empty array (T, n); "
-                         f"got shape {observations.shape}")
-    if observations.shape[1] != n_features:
-        raise ValueError(f"demo observations have {observations.shape[1]} values per state; the "
-                         f"env's observations have {n_features}")
-    observations = _check_array("demo observations", observations, observations.shape)
-    actions = _check_actions("demo actions", actions, observations.shape[0], n_actions)
-    return observations, actions
-
-
-def _info_means(rollouts):
-    """Mean over rollouts of each numeric entry of their last info dict (e.g. the highway's
-    speed and counters), for progress reports; non-numeric entries are left out."""
-    keys = [k for k, v in rollouts[0].last_info.items()
-            if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
-    return {k: float(np.mean([float(r.last_info.get(k, np.nan)) for r in rollouts]))
-            for k in keys}
-
-
-def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
-          workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, max_steps=None, callback=None,
-          state=None):
-    """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
-
-    Works with any environment with gymnasium's API and a discrete action space
-    (env.action_space.n actions, env.observation_space.shape observations, flattened). The env's
-    own reward is never used for training; its sum is only recorded (env_return_mean).
-
-    The result depends only on the arguments and `seed` (not on `workers`), provided
-    env.reset(seed=s) fully determines an episode, as gymnasium's API intends.
-
-    Args:
-        env: an environment, or a zero-argument callable that makes one. With workers > 1 each
-            worker process owns its own env: made by calling the maker in the worker, or a copy
-            of the instance (pickled, or inherited on fork). The maker (or instance) must be
-            picklable where the multiprocessing start method is not fork.
-        demos: the expert's demonstrations: a pair (observations (T, n), actions (T,)) or an
-            object with .observations and .actions.
-        iters: the total number of iterations to reach (t goes up to iters). When resuming from
-            `state`, only the iterations from state.iteration to iters are run.
-        n_directions: N, random directions sampled per iteration (2N rollouts).
-        top_k: K, directions used in the update, 1 <= K <= N.
-        step_size: alpha, the ARS step size (divided by N sigma_R, see `ars_update`).
-        noise: nu, the scale of the perturbations theta +- nu delta_i.
-        seed: the one seed every random draw derives from (directions and env seeds).
-        workers: processes that run the rollouts; 1 runs them in this process. The result is
-            bit-identical for any number.
-        disc_steps: gradient steps on the discriminator per iteration.
-        disc_lr: the discriminator's gradient-descent step size. The curvature of its loss grows
-            with the largest eigenvalue of the normalised states' second moment, so with many
-            strongly correlated features a smaller step may be needed.
-        disc_l2: L2 weight on the discriminator's weights (see Discriminator).
-        max_steps: cap on the length of a training rollout, or None to let the env end episodes.
-        callback: called as callback(state, record) after every iteration, with a TrainState
-            snapshot that training never changes afterwards (save it to checkpoint; keep the
-            last one to survive Ctrl-C) and that iteration's history record.
-        state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
-            the same hyperparameters, and is not modified.
-
-    Returns:
-        (policy, history): the LinearPolicy(theta_T, mu_T, Sigma_T), and the list of one dict
-        per iteration (from the first iteration of the run, including resumed ones) with keys
-        iteration, d_expert, d_policy, reward_mean, reward_max, disc_loss, sigma_r,
-        episode_length_mean, env_return_mean, info_mean (the mean of each numeric entry of the
-        rollouts' last info dicts), states_seen, theta_norm, seconds.
-
-    Raises:
-        ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
-        stopped; the last TrainState handed to `callback` is consistent.
-    """
-    # -- check the arguments ------------------------------------------------------------------
-    iters = _check_int("iters", iters, 0)
-    n_directions = _check_int("n_directions", n_directions, 1)
-    top_k = _check_int("top_k", top_k, 1, n_directions)
-    step_size = _check_float("step_size", step_size)
-    noise = _check_float("noise", noise)
-    seed = _check_int("seed", seed, 0)
-    workers = _check_int("workers", workers, 1)
-    disc_steps = _check_int("disc_steps", disc_steps, 0)
-    disc_lr = _check_float("disc_lr", disc_lr)
-    disc_l2 = _check_float("disc_l2", disc_l2, allow_zero=True)
-    if max_steps is not None:
-        max_steps = _check_int("max_steps", max_steps, 1)
-    if callback is not None and not callable(callback):
-        raise ValueError("callback must be None or callable as callback(state, record)")
-    config = {"n_directions": n_directions, "top_k": top_k, "step_size": step_size,
-              "noise": noise, "seed": seed, "disc_steps": disc_steps, "disc_lr": disc_lr,
-              "disc_l2": disc_l2, "max_steps": max_steps}
-
-    env_instance, made_here = _resolve_env(env)
-    pool = None
-    try:
-        n_actions, n_features = _env_sizes(env_instance)    # p, n
-        demo_obs, demo_actions = _check_demos(demos, n_actions, n_features)
-
-        # -- Algorithm 1, "Initialize: theta_0 = 0, mu_0 = 0, Sigma_0 = I" (or resume) ----------
-        if state is None:
-            t = 0
-            theta = np.zeros((n_actions, n_features))
-            stat = RunningStat(n_features)     # empty: mu_0 = 0, Sigma_0 = I (see _mu_sigma)
-            disc = Discriminator(n_actions, n_features, l2=disc_l2)
-            rng = np.random.default_rng(seed)
-            history = []
-        else:
-            if not isinstance(state, TrainState):
-                raise ValueError(f"state must be a TrainState or None; got {type(state).__name__}")
-            differing = sorted(key for key in set(config) | set(state.config)
-                               if config.get(key) != state.config.get(key))
-            if differing:
-                raise ValueError(f"state comes from a run with other hyperparameters: {differing} "
-                                 "differ; resume with the same ones")
-            if np.shape(state.theta) != (n_actions, n_features):
-                raise ValueError(f"state's theta has shape {np.shape(state.theta)}; this env needs "
-                                 f"{(n_actions, n_features)}")
-            if state.iteration > iters:
-                raise ValueError(f"state is at iteration {state.iteration}, past iters={iters}")
-            t = state.iteration
-            theta = np.array(state.theta, dtype=np.float64)
-            stat, disc = state.stat.copy(), state.disc.copy()
-            rng = _generator_from_state(state.rng_state)
-            history = list(state.history)
-
-        if workers > 1 and t < iters:
-            pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
-
-        while t < iters:
-            started = time.perf_counter()
-            # mu_t, Sigma_t: frozen for the whole iteration.
-            mu, sigma = _mu_sigma(stat)
-
-            # -- "Sample delta_t = {delta_1, ..., delta_N; delta_i in R^{p x n}} with i.i.d." ----
-            deltas = rng.standard_normal((n_directions, n_actions, n_features))
-            # Departure from the paper: the rollouts of +delta_i and -delta_i share one env seed
-            # (common random numbers), so r+ - r- measures the direction, not the luck of two
-            # different episodes. ARS gives every rollout its own episode.
-            env_seeds = rng.integers(0, 2**31 - 1, size=n_directions)
-
-            # -- "Collect 2N rollouts and their corresponding rewards using the 2N policies"
-            #    pi_{t,+-delta_i}(s) = (theta_t +- nu delta_i) diag(Sigma_t)^-1/2 (s - mu_t).
-            #    Ordered +delta_0, -delta_0, +delta_1, ...; a pool returns them in that order.
-            tasks = []
-            for i in range(n_directions):
-                tasks.append((theta + noise * deltas[i], mu, sigma, int(env_seeds[i]), max_steps))
-                tasks.append((theta - noise * deltas[i], mu, sigma, int(env_seeds[i]), max_steps))
-            if pool is None:
-                rollouts = [_run_task(env_instance, task) for task in tasks]
-            else:
-                rollouts = pool.map(_run_task_in_worker, tasks)
-            policy_obs = np.concatenate([r.observations for r in rollouts])
-            policy_actions = np.concatenate([r.actions for r in rollouts])
-
-            # -- "Update discriminator parameter phi_t": the least-squares loss, expert pairs
-            #    (target b = 1) vs the pairs of all 2N rollouts (target a = 0), all states
-            #    normalised with mu_t, Sigma_t.
-            expert_hat = normalize(demo_obs, mu, sigma)
-            policy_hat = normalize(policy_obs, mu, sigma)
-            disc_loss = disc.update(expert_hat, demo_actions, policy_hat, policy_actions,
-                                    steps=disc_steps, lr=disc_lr)
-
-            # -- "r(pi_{t,(i),+-}) = E_{(s,a) ~ pi_{t,+-delta_i}}[-log(1 - D_phi_t(s, a))]", with
-            #    the just-updated discriminator.
-            # Departure from the paper: the reward of a rollout is the sum over its steps, not the
-            # mean. The mean pays nothing for crashing early: a short episode with a few
-            # expert-like steps would score as well as a full one. (Every step's reward is > 0,
-            # so the sum also pays for staying in the episode, as an expert that does not crash
-            # does.)
-            step_rewards = disc.reward(policy_hat, policy_actions)
-            ends = np.cumsum([r.length for r in rollouts])[:-1]
-            returns = np.array([chunk.sum() for chunk in np.split(step_rewards, ends)])
-            r_plus, r_minus = returns[0::2], returns[1::2]
-
-            # -- "Update the policy parameter theta_t":
-            #    theta_{t+1} = theta_t + alpha / (N sigma_R) sum_{i<=K} [r+_(i) - r-_(i)] delta_(i)
-            theta = ars_update(theta, deltas, r_plus, r_minus, step_size=step_size, top_k=top_k)
-            if not np.all(np.isfinite(theta)):
-                raise FloatingPointError("theta became NaN or inf")
-
-            # -- "Set mu_{t+1}, Sigma_{t+1} to be the mean and covariance of the states
-            #    encountered from the start of training": every state of this iteration's 2N
-            #    training rollouts, added after the iteration (frozen during it). Evaluation
-            #    rollouts never update it.
-            stat.push_batch(policy_obs)
-
-            # -- "t = t + 1", and a record of the iteration.
-            keep = top_directions(r_plus, r_minus, top_k)
-            record = {
-                "iteration": t,
-                "d_expert": float(np.mean(disc.prob(expert_hat, demo_actions))),
-                "d_policy": float(np.mean(disc.prob(policy_hat, policy_actions))),
-                "reward_mean": float(np.mean(returns)),
-                "reward_max": float(np.max(returns)),
-                "disc_loss": float(disc_loss),
-                "sigma_r": float(np.std(np.concatenate([r_plus[keep], r_minus[keep]]))),
-                "episode_length_mean": float(np.mean([r.length for r in rollouts])),
-                "env_return_mean": float(np.mean([r.env_return for r in rollouts])),
-                "info_mean": _info_means(rollouts),
-                "states_seen": int(stat.count),
-                "theta_norm": float(np.linalg.norm(theta)),
-                "seconds": time.perf_counter() - started,
-            }
-            t += 1
-            history.append(record)
-            if callback is not None:
-                snapshot = TrainState(t, theta.copy(), stat.copy(), disc.copy(),
-                                      rng.bit_generator.state, list(history), dict(config))
-                callback(snapshot, record)
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
-        if made_here and hasattr(env_instance, "close"):
-            env_instance.close()
-
-    return LinearPolicy(theta, *_mu_sigma(stat)), history
-
-
 # =============================================================================================
-# ===== end of Algorithm 1; the experiment (`python ailrs.py`) follows =========================
+# The experiment: `python ailrs.py` on the highway
 # =============================================================================================
 #
-# Everything below is the paper's experiment on our highway: record (or reuse) the expert's
-# demonstrations, train AILRS, fit the BC baseline, evaluate Expert, AILRS and BC on held-out
-# episodes, and print the comparison. It is the only part of this file that knows the highway.
+# Record (or reuse) the expert's demonstrations, train AILRS, fit the BC baseline, evaluate
+# Expert, AILRS and BC on held-out episodes, and print the paper's comparison. This is the only
+# part of the file that knows the highway; it imports `highway` and `expert` where it needs them.
 
 # Env seeds. train() draws its rollouts' seeds from [0, 2**31 - 1); demonstrations and evaluation
 # use seeds at and above 2**31, so the three sets are disjoint by construction.
@@ -1050,6 +1063,123 @@ def env_config(config):
                 vehicles=config.vehicles)
 
 
+def make_highway(config, **kwargs):
+    """The experiment's highway for a Config (imported here: the top of this file needs numpy
+    alone)."""
+    from highway import Highway
+    return Highway(**kwargs, **env_config(config))
+
+
+def highway_maker(config):
+    """A picklable zero-argument maker of the experiment's highway, for `train`'s workers."""
+    from highway import Highway
+    return functools.partial(Highway, **env_config(config))
+
+
+# ---------------------------------------------------------------------------------------------
+# The baseline: behaviour cloning (BC), the same linear policy class fitted by softmax regression
+# ---------------------------------------------------------------------------------------------
+#
+# BC reads the demonstrations as a labelled data set, state -> action, and fits the policy class
+# AILRS trains, scores theta diag(sigma)^-1/2 (s - mu) and the argmax, with mu and sigma the mean
+# and variance of the demonstration states: multinomial logistic regression (softmax
+# cross-entropy), its gradient written out by hand, minimised by full-batch gradient descent.
+
+def _log_softmax(logits):
+    """Row-wise log softmax of an (m, p) array, shifted by the row maximum: exp cannot overflow."""
+    z = logits - logits.max(axis=1, keepdims=True)
+    return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+
+
+def bc_loss_and_grad(theta, states_hat, actions, l2):
+    """Mean softmax cross-entropy of theta on normalised states, and its gradient.
+
+    L(theta) = mean_j [ -log softmax(theta s_hat_j)[a_j] ] + l2/2 ||theta||^2
+
+    The gradient by hand: d/dlogits of -log softmax(z)[a] is softmax(z) - onehot(a), and the
+    logits are theta @ s_hat, so dL/dtheta = mean_j (softmax_j - onehot_j) s_hat_j^T + l2 theta.
+
+    Args:
+        theta: array (p, n).
+        states_hat: array (m, n), normalised states.
+        actions: int array (m,), the expert's actions.
+        l2: weight of the L2 penalty.
+
+    Returns:
+        (loss, grad): a float and an array (p, n).
+    """
+    m = states_hat.shape[0]
+    log_probs = _log_softmax(states_hat @ theta.T)                  # (m, p)
+    probs = np.exp(log_probs)
+    rows = np.arange(m)
+    loss = -log_probs[rows, actions].mean() + 0.5 * l2 * np.sum(theta * theta)
+    probs[rows, actions] -= 1.0                                     # softmax - onehot
+    grad = probs.T @ states_hat / m + l2 * theta
+    return float(loss), grad
+
+
+def fit_bc(observations, actions, n_actions, *, steps=500, lr=None, l2=1e-4):
+    """Fit the linear policy to demonstrations by softmax regression (behaviour cloning).
+
+    mu and sigma are the mean and (population) variance of the demonstration states; the states
+    are normalised with them (coordinates with variance below VAR_FLOOR become 0), then theta
+    minimises the mean cross-entropy plus l2/2 ||theta||^2 by full-batch gradient descent from
+    theta = 0. No randomness is involved: the same data give the same theta.
+
+    No bias term: `LinearPolicy` has none (scores = theta s_hat), so to compare policy class with
+    policy class BC fits none either. The cost: with normalised (zero-mean) states the model
+    cannot express a preference for an action that does not depend on the state, e.g. a frequent
+    "keep lane".
+
+    Args:
+        observations: array (T, n), the expert's states.
+        actions: int array (T,), the expert's action in each state, in [0, n_actions).
+        n_actions: p, the number of discrete actions.
+        steps: number of gradient-descent steps.
+        lr: step size. None (default) takes 1/L, with L = 0.5 * the largest eigenvalue of
+            S_hat^T S_hat / T + l2 an upper bound on the curvature of the loss (the Hessian of the
+            softmax cross-entropy in the logits is at most 1/2): with it gradient descent never
+            overshoots, whatever the scale or correlation of the features.
+        l2: weight of the L2 penalty on theta, >= 0. A little keeps theta finite on separable
+            data, where the plain cross-entropy keeps pushing ||theta|| up.
+
+    Returns:
+        (theta, mu, sigma): arrays (p, n), (n,), (n,) float64, ready for
+        `LinearPolicy(theta, mu, sigma)`.
+    """
+    n_actions = _check_int("n_actions", n_actions, 1)
+    observations, actions = _check_demos((observations, actions), n_actions)
+    steps = _check_int("steps", steps, 0)
+    l2 = _check_float("l2", l2, allow_zero=True)
+    if lr is not None:
+        lr = _check_float("lr", lr)
+
+    mu = observations.mean(axis=0)
+    sigma = observations.var(axis=0)
+    states_hat = normalize(observations, mu, sigma)
+    if lr is None:
+        gram = states_hat.T @ states_hat / states_hat.shape[0]
+        curvature = 0.5 * np.linalg.eigvalsh(gram)[-1] + l2
+        lr = 1.0 / curvature if curvature > 0 else 1.0   # all coordinates constant: nothing to fit
+
+    theta = np.zeros((n_actions, observations.shape[1]))
+    for _ in range(steps):
+        _, grad = bc_loss_and_grad(theta, states_hat, actions, l2)
+        theta = theta - lr * grad
+    if not np.all(np.isfinite(theta)):
+        raise FloatingPointError("behaviour cloning diverged: theta is not finite")
+    return theta, mu, sigma
+
+
+def bc_accuracy(theta, mu, sigma, observations, actions):
+    """Share of the demonstrations on which the linear policy picks the expert's action.
+
+    Ties between scores go to the lowest action index (np.argmax).
+    """
+    scores = normalize(observations, mu, sigma) @ np.asarray(theta, dtype=np.float64).T
+    return float(np.mean(np.argmax(scores, axis=1) == np.asarray(actions)))
+
+
 # ---------------------------------------------------------------------------------------------
 # Evaluation: the paper's comparison
 # ---------------------------------------------------------------------------------------------
@@ -1062,6 +1192,7 @@ def evaluate(env, act, expert, episodes):
     """Run the policy ``act`` (observation → action) on the held-out seeds: per-episode metrics
     plus agreement with the expert, the share of the policy's own visited states where the
     expert would have chosen the same action."""
+    from expert import run_episode
     rows = []
     for i in range(episodes):
         observations, actions, metrics = run_episode(env, act, EVAL_SEED_BASE + i)
@@ -1226,15 +1357,16 @@ def _progress_line(record, iters, elapsed, first):
 
 def _demonstrations(config, folder, demos_path, env):
     """Load --demos PATH, or the run folder's demos.npz, or record new ones there."""
+    from expert import Expert, load, record, save
     if demos_path is None and os.path.exists(os.path.join(folder, "demos.npz")):
         demos_path = os.path.join(folder, "demos.npz")
     if demos_path is not None:
-        demos = load_demos(demos_path, env=env)
+        demos = load(demos_path, env=env)
         print(f"demonstrations: {len(demos)} episodes, {len(demos.actions)} pairs from {demos_path}")
         return demos
     started = time.perf_counter()
     demos = record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
-    save_demos(os.path.join(folder, "demos.npz"), demos)
+    save(os.path.join(folder, "demos.npz"), demos)
     print(f"demonstrations: recorded {len(demos)} expert episodes, {len(demos.actions)} pairs, "
           f"in {time.perf_counter() - started:.1f} s")
     return demos
@@ -1242,7 +1374,8 @@ def _demonstrations(config, folder, demos_path, env):
 
 def run_evaluation(config, folder, policy, demos, history):
     """Fit BC, evaluate Expert, AILRS and BC, print and save the comparison."""
-    env = Highway(**env_config(config))
+    from expert import Expert
+    env = make_highway(config)
     expert = Expert.for_env(env)
     bc_policy = LinearPolicy(*fit_bc(demos.observations, demos.actions, env.action_space.n,
                                      steps=config.bc_steps))
@@ -1284,7 +1417,7 @@ def run_training(config, folder, demos, state=None):
 
     try:
         policy, history = train(
-            functools.partial(Highway, **env_config(config)), demos, iters=config.iters,
+            highway_maker(config), demos, iters=config.iters,
             n_directions=config.n_directions, top_k=config.top_k, step_size=config.step_size,
             noise=config.noise, seed=config.seed, workers=workers, disc_steps=config.disc_steps,
             disc_lr=config.disc_lr, disc_l2=config.disc_l2, callback=checkpoint, state=state)
@@ -1293,7 +1426,7 @@ def run_training(config, folder, demos, state=None):
         interrupted = True
         snapshot = last["state"]
         if snapshot is None:  # stopped during the first iteration: the initial policy
-            env = Highway(**env_config(config))
+            env = make_highway(config)
             policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
             history = []
         else:
@@ -1315,9 +1448,9 @@ def experiment(config, folder, demos_path=None, resume=False):
         if os.path.exists(state_path):
             state = load_state(state_path)
     _write_text(os.path.join(folder, "config.json"),
-                  json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+                json.dumps(dataclasses.asdict(config), indent=2) + "\n")
     print(f"run folder {folder}")
-    env = Highway(**env_config(config))
+    env = make_highway(config)
     demos = _demonstrations(config, folder, demos_path, env)
     if state is not None:
         print(f"resuming at iteration {state.iteration} of {config.iters}")
@@ -1327,9 +1460,10 @@ def experiment(config, folder, demos_path=None, resume=False):
 
 
 def watch(folder, fps):
+    from highway import play
     config = _read_config(folder)
     policy, _ = load_policy(os.path.join(folder, "policy.npz"))
-    env = Highway(render_mode="ansi", **env_config(config))
+    env = make_highway(config, render_mode="ansi")
     if policy.n_features != env.observation_space.shape[0]:
         raise ValueError(f"{folder}: the policy expects {policy.n_features} inputs, the env "
                          f"gives {env.observation_space.shape[0]}")
@@ -1343,6 +1477,9 @@ def watch(folder, fps):
 
 def _config_docs():
     """{field: its one-line docstring} read from the Config class's source, for --help."""
+    import ast
+    import inspect
+    import textwrap
     tree = ast.parse(textwrap.dedent(inspect.getsource(Config)))
     body = tree.body[0].body
     docs = {}
@@ -1354,8 +1491,9 @@ def _config_docs():
 
 
 def _parser():
+    from highway import OneLineParser
     parser = OneLineParser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
-                     "demonstrations, training, BC baseline, the paper's comparison.")
+                           "demonstrations, training, BC baseline, the paper's comparison.")
     defaults, docs = Config(), _config_docs()
     for field in dataclasses.fields(Config):
         default = getattr(defaults, field.name)
@@ -1391,7 +1529,7 @@ def _validate(config):
         if not ok:
             raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got "
                              f"{getattr(config, name)}")
-    Highway(**env_config(config))  # an impossible highway raises its own ValueError
+    make_highway(config)  # an impossible highway raises its own ValueError
 
 
 def main(argv=None):
@@ -1406,10 +1544,10 @@ def main(argv=None):
         if args.watch:
             return watch(args.watch, args.fps)
         if args.eval:
+            from expert import load
             config = _read_config(args.eval)
             policy, _ = load_policy(os.path.join(args.eval, "policy.npz"))
-            demos = load_demos(os.path.join(args.eval, "demos.npz"),
-                               env=Highway(**env_config(config)))
+            demos = load(os.path.join(args.eval, "demos.npz"), env=make_highway(config))
             if policy.n_features != demos.observations.shape[1]:
                 raise ValueError(f"{args.eval}: policy and demonstrations disagree in size")
             run_evaluation(config, args.eval, policy, demos, history=[])

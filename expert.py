@@ -45,11 +45,13 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 
 import numpy as np
 
+# The atomic write of every file the project writes lives with the run folder, in ailrs.py's
+# plumbing (its top, Algorithm 1, needs numpy alone and imports nothing of ours at load).
+from ailrs import write_atomic
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
                      RIGHT, Highway, OneLineParser, play)
 
@@ -344,25 +346,6 @@ def _demo_arrays(demos):
                   seeds=demos.seeds, collided=demos.collided)
     arrays.update({f"metric_{k}": v for k, v in demos.metrics.items()})
     return arrays
-
-
-def write_atomic(path, write):
-    """Write a file atomically: ``write(f)`` fills a temp file in the same folder (binary mode),
-    which is synced and renamed over ``path``, so ``path`` always holds either the old file or the
-    complete new one, even if the process dies while writing."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save(path, demos):

@@ -1,6 +1,10 @@
 """Tests of Algorithm 1 in ailrs.py, each against an independent reference."""
 
 import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +12,7 @@ import pytest
 import ailrs
 from toy_env import ToyEnv, agreement, expert_demos
 
+ROOT = Path(__file__).resolve().parent.parent
 HISTORY_KEYS = {"iteration", "d_expert", "d_policy", "reward_mean", "reward_max", "disc_loss",
                 "sigma_r", "episode_length_mean", "env_return_mean", "seconds"}
 
@@ -183,15 +188,12 @@ def test_running_stat_matches_numpy_in_pieces_and_merged():
     first, second = ailrs.RunningStat(5), ailrs.RunningStat(5)
     first.push_batch(data[:400])
     for row in data[400:]:
-        second.push(row)
+        second.push_batch(row[None, :])
     first.merge(second)
     assert first.count == 1000
     np.testing.assert_allclose(first.mean, np.mean(data, axis=0), rtol=1e-12)
     np.testing.assert_allclose(first.var, np.var(data, axis=0), rtol=1e-6)
 
-    again = ailrs.RunningStat.from_arrays(**first.to_arrays())
-    np.testing.assert_array_equal(again.mean, first.mean)
-    np.testing.assert_array_equal(again.var, first.var)
     copy = first.copy()
     copy.push_batch(data[:10])
     assert first.count == 1000 and copy.count == 1010
@@ -204,7 +206,7 @@ def test_near_zero_variance_coordinate_normalises_to_zero():
     stat = ailrs.RunningStat(3)
     stat.push_batch(data)
     policy = ailrs.LinearPolicy(np.ones((2, 3)), stat.mean, stat.var)
-    normalised = policy.normalize(data + [0.0, 5.0, 5.0])
+    normalised = ailrs.normalize(data + [0.0, 5.0, 5.0], policy.mu, policy.sigma)
     assert np.all(np.isfinite(normalised))
     np.testing.assert_array_equal(normalised[:, 1:], 0.0)
     assert np.std(normalised[:, 0]) == pytest.approx(1.0)
@@ -392,6 +394,11 @@ def test_load_state_rejects_bad_files(demos, tmp_path):
     loaded = ailrs.load_state(good)
     np.testing.assert_array_equal(loaded.theta, states[-1].theta)
     assert loaded.rng_state == states[-1].rng_state
+    assert loaded.stat.count == states[-1].stat.count
+    np.testing.assert_array_equal(loaded.stat.mean, states[-1].stat.mean)
+    np.testing.assert_array_equal(loaded.stat.var, states[-1].stat.var)
+    np.testing.assert_array_equal(loaded.disc.weights, states[-1].disc.weights)
+    np.testing.assert_array_equal(loaded.disc.bias, states[-1].disc.bias)
 
     raw = good.read_bytes()
     truncated = tmp_path / "truncated.npz"
@@ -435,3 +442,28 @@ def test_demos_as_an_object(demos):
     policy, _ = ailrs.train(ToyEnv(), Demos(), iters=2, seed=0)
     reference, _ = ailrs.train(ToyEnv(), demos, iters=2, seed=0)
     np.testing.assert_array_equal(policy.theta, reference.theta)
+
+
+def test_algorithm_1_needs_numpy_alone(tmp_path):
+    # With pymunk and the highway side blocked, `import ailrs`, training (in two worker
+    # processes too), BC and a saved and reloaded checkpoint must all work.
+    code = textwrap.dedent(f"""
+        import sys
+        for name in ("pymunk", "highway", "expert", "lidar"):
+            sys.modules[name] = None      # importing any of them now raises ImportError
+        sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / "tests")!r}]
+        import ailrs
+        from toy_env import ToyEnv, expert_demos
+        states = []
+        demos = expert_demos(n_episodes=5)
+        policy, history = ailrs.train(ToyEnv(), demos, iters=3, seed=0, workers=2,
+                                      callback=lambda state, record: states.append(state))
+        ailrs.save_state({str(tmp_path / "state.npz")!r}, states[-1])
+        assert ailrs.load_state({str(tmp_path / "state.npz")!r}).iteration == 3
+        theta, mu, sigma = ailrs.fit_bc(*demos, 3, steps=10)
+        blocked = [m for m in ("pymunk", "highway", "expert", "lidar") if sys.modules[m] is not None]
+        print("trained", len(history), "blocked", blocked)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "trained 3 blocked []"

@@ -1,23 +1,19 @@
-"""Tests of behaviour cloning in bc.py."""
-
-import ast
-import os
+"""Tests of the behaviour-cloning baseline (BC), in the experiment part of ailrs.py."""
 
 import numpy as np
 import pytest
 
 import ailrs
-import bc
 from toy_env import expert_demos
 
 
 def test_bc_fits_separable_demonstrations():
     observations, actions = expert_demos(n_episodes=20)      # 400 pairs, a linear expert
-    theta, mu, sigma = bc.fit_bc(observations, actions, 3)
+    theta, mu, sigma = ailrs.fit_bc(observations, actions, 3)
     assert theta.shape == (3, 4) and mu.shape == (4,) and sigma.shape == (4,)
     np.testing.assert_allclose(mu, observations.mean(axis=0))
     np.testing.assert_allclose(sigma, observations.var(axis=0))
-    accuracy = bc.bc_accuracy(theta, mu, sigma, observations, actions)
+    accuracy = ailrs.bc_accuracy(theta, mu, sigma, observations, actions)
     assert accuracy >= 0.98
     # The exact form ailrs.LinearPolicy takes, and the same decisions.
     policy = ailrs.LinearPolicy(theta, mu, sigma)
@@ -31,21 +27,21 @@ def test_bc_gradient_matches_finite_differences():
     rng = np.random.default_rng(0)
     states, actions = rng.normal(size=(30, 4)), rng.integers(0, 3, size=30)
     theta = rng.normal(size=(3, 4))
-    _, grad = bc.bc_loss_and_grad(theta, states, actions, l2=0.05)
+    _, grad = ailrs.bc_loss_and_grad(theta, states, actions, l2=0.05)
     numeric = np.zeros_like(theta)
     h = 1e-6
     for index in np.ndindex(*theta.shape):
         plus, minus = theta.copy(), theta.copy()
         plus[index] += h
         minus[index] -= h
-        numeric[index] = (bc.bc_loss_and_grad(plus, states, actions, 0.05)[0]
-                          - bc.bc_loss_and_grad(minus, states, actions, 0.05)[0]) / (2 * h)
+        numeric[index] = (ailrs.bc_loss_and_grad(plus, states, actions, 0.05)[0]
+                          - ailrs.bc_loss_and_grad(minus, states, actions, 0.05)[0]) / (2 * h)
     np.testing.assert_allclose(grad, numeric, rtol=1e-5, atol=1e-10)
 
 
 def test_bc_loss_by_hand():
     # theta = 0: every action has probability 1/3, loss log 3.
-    loss, _ = bc.bc_loss_and_grad(np.zeros((3, 2)), np.ones((4, 2)), np.array([0, 1, 2, 0]), 0.0)
+    loss, _ = ailrs.bc_loss_and_grad(np.zeros((3, 2)), np.ones((4, 2)), np.array([0, 1, 2, 0]), 0.0)
     assert loss == pytest.approx(np.log(3.0))
 
 
@@ -54,20 +50,20 @@ def test_bc_is_deterministic_and_finite_on_huge_features():
     observations = rng.normal(size=(200, 3)) * [1e6, 1.0, 1e-6]
     # Split at the mean: without a bias the boundary must pass through mu.
     actions = (observations[:, 0] > observations[:, 0].mean()).astype(np.int64)
-    first = bc.fit_bc(observations, actions, 2, steps=50)
-    second = bc.fit_bc(observations, actions, 2, steps=50)
+    first = ailrs.fit_bc(observations, actions, 2, steps=50)
+    second = ailrs.fit_bc(observations, actions, 2, steps=50)
     for a, b in zip(first, second):
         np.testing.assert_array_equal(a, b)
     assert np.all(np.isfinite(first[0]))
-    assert bc.bc_accuracy(*first, observations, actions) >= 0.98
+    assert ailrs.bc_accuracy(*first, observations, actions) >= 0.98
 
 
 def test_normalize_zeroes_low_variance():
     states = np.array([[1.0, 5.0, 2.0], [3.0, 5.0, 4.0]])
-    out = bc.normalize(states, mu=[2.0, 5.0, 3.0], sigma=[1.0, 0.0, 1e-9])
+    out = ailrs.normalize(states, mu=[2.0, 5.0, 3.0], sigma=[1.0, 0.0, 1e-9])
     np.testing.assert_array_equal(out, [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     with pytest.raises(ValueError, match="sigma"):
-        bc.normalize(states, mu=[0.0, 0.0, 0.0], sigma=[1.0, -1.0, 1.0])
+        ailrs.normalize(states, mu=[0.0, 0.0, 0.0], sigma=[1.0, -1.0, 1.0])
 
 
 @pytest.mark.parametrize("args, kwargs, message", [
@@ -84,16 +80,4 @@ def test_normalize_zeroes_low_variance():
 ])
 def test_fit_bc_bad_input(args, kwargs, message):
     with pytest.raises(ValueError, match=message):
-        bc.fit_bc(*args, **kwargs)
-
-
-def test_bc_does_not_import_ailrs():
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bc.py")
-    tree = ast.parse(open(path, encoding="utf-8").read())
-    imported = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            imported.update(alias.name.split(".")[0] for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            imported.add((node.module or "").split(".")[0])
-    assert imported <= {"numpy"}, imported
+        ailrs.fit_bc(*args, **kwargs)

@@ -1,21 +1,25 @@
-"""Speed benchmarks: prints figures, asserts nothing.
+"""Benchmarks: prints figures, asserts nothing (pytest does not collect this file).
 
-    python bench.py            # highway decision steps per second, one core
-    python bench.py --quick    # shorter runs
-    python bench.py --sweep search          # AILRS settings: agreement, speed, collisions (slow)
-    python bench.py --sweep discriminator   # a second round
-    python bench.py --dagger                # what agreement the linear policy class can reach
+    python tests/bench.py            # highway decision steps per second, one core
+    python tests/bench.py --quick    # shorter runs
+    python tests/bench.py --sweep search         # AILRS settings: agreement, speed, collisions (slow)
+    python tests/bench.py --sweep discriminator  # a second round
+    python tests/bench.py --dagger               # what agreement the linear policy class can reach
 
 Each figure is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process.
 """
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from highway import DEFAULTS, Highway
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # the project's modules
+
+from highway import DEFAULTS, Highway  # noqa: E402
 
 # highway-env's highway-v0: 4 lanes, 50 vehicles, 15 Hz physics, 1 Hz decisions; with
 # LidarObservation's 16 cells up to 60 m. highway-v0 itself does about 5.3 decision steps a
@@ -126,7 +130,6 @@ def dagger(rounds=8, episodes=20):
     AILRS may not, so it is a reference for the policy class, not a baseline for the paper.
     """
     import ailrs
-    from bc import fit_bc
     from expert import Expert, record, run_episode
 
     config = ailrs.Config()
@@ -137,7 +140,7 @@ def dagger(rounds=8, episodes=20):
     print(f"DAgger on the experiment's highway ({config.n_rays} rays), {episodes} held-out "
           "episodes a round")
     for r in range(rounds):
-        policy = ailrs.LinearPolicy(*fit_bc(states, actions, env.action_space.n,
+        policy = ailrs.LinearPolicy(*ailrs.fit_bc(states, actions, env.action_space.n,
                                             steps=config.bc_steps))
         held_out = ailrs.evaluate(env, policy.act, expert, episodes)
         print(f"round {r}: {len(actions):6d} pairs  on-policy agreement "
@@ -165,13 +168,13 @@ def main(argv=None):
         return 0
     if args.sweep:
         if args.iters < 1 or args.seeds < 1 or args.processes < 1:
-            parser.exit(2, "bench.py: --iters, --seeds and --processes must be >= 1\n")
+            parser.exit(2, "tests/bench.py: --iters, --seeds and --processes must be >= 1\n")
         sweep(args.sweep, args.iters, args.seeds, every=max(args.iters // 4, 1), episodes=10,
               processes=args.processes)
         return 0
     steps = 1000 if args.quick else args.steps
     if steps < 1:
-        parser.exit(2, "bench.py: --steps must be >= 1\n")
+        parser.exit(2, "tests/bench.py: --steps must be >= 1\n")
     d = DEFAULTS
     rows = [(f"defaults ({d['lanes']} lanes, {d['vehicles']} vehicles, "
              f"{d['physics_hz']}/{d['decision_hz']} Hz, {d['n_rays']} rays)", {}),
