@@ -18,8 +18,8 @@ The file reads top to bottom in two parts:
    evaluation, the comparison, figures) and the command line, `python ailrs.py`. Only the
    experiment imports `highway` and `expert`, and only where it needs them.
 
-Every departure from the paper is marked "Departure from the paper:" where it happens and listed
-in the README. Every random draw comes from one np.random.Generator made from one seed, so the
+Every departure from the paper is marked where it happens, by a comment that opens with the
+words "Departure from the paper", and listed in the README. Every random draw comes from one np.random.Generator made from one seed, so the
 same seed gives the same result, with any number of worker processes.
 """
 

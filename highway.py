@@ -85,6 +85,8 @@ ACTION_NAMES = ("keep", "accelerate", "decelerate", "left", "right")
 
 OBSERVATION_EXTRAS = ("left_warning", "right_warning", "front_warning",
                       "forward_distance", "forward_speed", "own_speed")
+REWARD_TERMS = ("reward_longitudinal", "reward_lane_change", "reward_overtake",
+                "reward_violation", "reward_collision")
 
 KMH = 1.0 / 3.6          # one km/h in m/s
 CAR_LENGTH = 5.0         # m, every vehicle (ego included) is a 5 m × 2 m box
@@ -223,6 +225,7 @@ class Highway:
 
     metadata = {"render_modes": ["ansi"]}
 
+    # ------------------------------------------------------------------ the config and the road
     def __init__(self, render_mode=None, **config):
         unknown = sorted(set(config) - set(DEFAULTS))
         if unknown:
@@ -251,6 +254,369 @@ class Highway:
         self._build_space()
         self._needs_reset = True
 
+    # ------------------------------------------------------------------ reset
+    def reset(self, *, seed=None, options=None):
+        """Start an episode. Returns ``(observation, info)``.
+
+        ``seed`` re-seeds the env's generator (``np_random``); None continues it (the first
+        reset without a seed draws one from the OS, as gymnasium does). ``options`` may hold:
+
+        * ``ego_lane``: the ego's starting lane (default: drawn at random);
+        * ``ego_speed_kmh``: its starting speed and set-speed (default ``start_speed_kmh``);
+        * ``traffic``: a hand-built scene instead of random traffic, a list of exactly
+          ``vehicles`` entries ``(lane, x, speed_kmh)``: x in metres relative to the ego,
+          each vehicle starting at its desired speed. Used by tests and exercises.
+        """
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed must be a whole number >= 0 or None, got {seed!r}")
+            self.np_random = np.random.default_rng(int(seed))
+        rng = self.np_random
+        options = dict(options or {})
+        allowed = ["ego_lane", "ego_speed_kmh", "traffic"]
+        unknown = sorted(set(options) - set(allowed))
+        if unknown:
+            raise ValueError(f"unknown reset options {unknown}; allowed: {allowed}")
+        c = self.config
+        ego_lane = options.get("ego_lane")
+        if ego_lane is None:
+            ego_lane = int(rng.integers(self.lanes))
+        elif _as_action(ego_lane, self.lanes) is None:
+            raise ValueError(f"ego_lane must be a lane in 0..{self.lanes - 1}, got {ego_lane!r}")
+        ego_lane = int(ego_lane)
+        ego_speed = options.get("ego_speed_kmh", c["start_speed_kmh"])
+        if not (isinstance(ego_speed, (int, float, np.number))
+                and c["speed_min_kmh"] <= ego_speed <= c["speed_max_kmh"]):
+            raise ValueError(f"ego_speed_kmh must lie in [{c['speed_min_kmh']}, "
+                             f"{c['speed_max_kmh']}], got {ego_speed!r}")
+
+        n = self.n_vehicles + 1
+        self._index = np.arange(n)
+        self.x = np.zeros(n)
+        self.lane_from = np.zeros(n, dtype=np.int64)
+        self.lane_from[0] = ego_lane
+        self.v0 = np.empty(n)               # desired speeds; the ego's is its set-speed
+        self.v0[0] = ego_speed * KMH
+        if options.get("traffic") is not None:
+            self._place_scene(options["traffic"])
+        else:
+            slots = self._reset_slots(self.lanes, ego_lane)
+            chosen = rng.choice(len(slots), size=self.n_vehicles, replace=False)
+            for i, s in enumerate(chosen, start=1):
+                self.lane_from[i], self.x[i] = slots[s]
+            self.x[1:] += rng.uniform(-SPAWN_JITTER, SPAWN_JITTER, self.n_vehicles)
+            lo, hi = c["traffic_kmh"]
+            self.v0[1:] = rng.uniform(lo, hi, self.n_vehicles) * KMH
+        self.lane_to = self.lane_from.copy()
+        self.progress = np.ones(n)          # 1 = not changing lanes
+        self.v = self.v0.copy()
+        self.heading = np.zeros(n)
+        self.y = self._lateral_position()
+
+        self.steps = 0
+        self.time = 0.0
+        self.start_x = 0.0
+        self.counters = dict(lane_changes=0, lane_change_decisions=0, overtakes=0,
+                             violations=0, collision=False)
+        self.ego_lane = ego_lane
+        self._sync_space()
+        self._touched = False
+        self._needs_reset = False
+        obs = self._observation()
+        return obs, self._info(dict.fromkeys(REWARD_TERMS, 0.0))
+
+    def _reset_slots(self, lanes, ego_lane):
+        """Candidate (lane, x) places for traffic at reset, relative to an ego at x = 0.
+
+        Slots are SPAWN_SPACING apart in each lane; none lies within 40 m ahead / 30 m behind
+        the ego in its own lane, nor within 12 m of it in any lane, so the ego starts with room.
+        """
+        c = self.config
+        xs = np.arange(-c["traffic_behind"] + SPAWN_JITTER, c["traffic_ahead"] - SPAWN_JITTER,
+                       SPAWN_SPACING)
+        slots = []
+        for lane in range(lanes):
+            for x in xs:
+                if abs(x) < 12.0 or (lane == ego_lane and -30.0 < x < 40.0):
+                    continue
+                slots.append((lane, float(x)))
+        return slots
+
+    def _place_scene(self, traffic):
+        """Put the other vehicles where a hand-built scene says (see `reset`)."""
+        try:
+            rows = [(int(lane), float(x), float(kmh)) for lane, x, kmh in traffic]
+        except (TypeError, ValueError):
+            raise ValueError("traffic must be a list of (lane, x, speed_kmh) triples, "
+                             f"got {traffic!r}") from None
+        if len(rows) != self.n_vehicles:
+            raise ValueError(f"traffic has {len(rows)} vehicles but the env was built with "
+                             f"vehicles={self.n_vehicles}")
+        for i, (lane, x, kmh) in enumerate(rows, start=1):
+            if not (0 <= lane < self.lanes and math.isfinite(x) and math.isfinite(kmh)
+                    and kmh >= 0):
+                raise ValueError(f"traffic entry {i - 1} {rows[i - 1]}: lane must be in "
+                                 f"0..{self.lanes - 1}, x finite, speed_kmh >= 0")
+            self.lane_from[i], self.x[i], self.v0[i] = lane, x, kmh * KMH
+        for lane in range(self.lanes):  # the ego (x = 0) included
+            xs = np.sort(self.x[self.lane_from == lane])
+            if np.any(np.diff(xs) < CAR_LENGTH):
+                raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in "
+                                 f"lane {lane}")
+
+    # ------------------------------------------------------------------ step
+    def step(self, action):
+        """Advance one decision step. Returns ``(obs, reward, terminated, truncated, info)``."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step(), and again after an episode ends "
+                               "(terminated or truncated)")
+        a = _as_action(action, len(ACTION_NAMES))
+        if a is None:
+            valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
+            raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
+        c = self.config
+
+        # The supervisor's decision: set-speed or lane-change command for the ego.
+        lane_change = violation = False
+        if a == ACCELERATE:
+            self.v0[0] = min(self.v0[0] + c["speed_step_kmh"] * KMH, self.v_max)
+        elif a == DECELERATE:
+            self.v0[0] = max(self.v0[0] - c["speed_step_kmh"] * KMH, self.v_min)
+        elif a in (LEFT, RIGHT):
+            if self._command_lane_change(+1 if a == LEFT else -1):
+                self.counters["lane_change_decisions"] += 1
+                lane_change = True
+            else:
+                self.counters["violations"] += 1
+                violation = True
+
+        self._recycle_traffic()
+        self._find_leaders()
+        if self.steps % self.mobil_every == 0:
+            self._traffic_lane_changes()
+        ahead_before = self.x[1:] > self.x[0]
+        for _ in range(self.substeps):
+            self._physics_substep()
+            self._sync_space()
+            if self._touched:  # pymunk saw the ego touch another vehicle
+                break
+        collided = self._touched
+        self.steps += 1
+
+        passed = int(np.count_nonzero(ahead_before & (self.x[1:] <= self.x[0])))
+        self.counters["overtakes"] += passed
+        lane = self._ego_lane()
+        if lane != self.ego_lane:
+            self.counters["lane_changes"] += 1
+            self.ego_lane = lane
+        if collided:
+            self.counters["collision"] = True
+        terms = self._reward_terms(lane_change, violation, passed, collided)
+        terminated = collided
+        distance = self.x[0] - self.start_x
+        truncated = not terminated and (
+            self.steps >= self.max_steps
+            or (c["episode_distance"] is not None and distance >= c["episode_distance"]))
+        self._needs_reset = terminated or truncated
+        reward = float(sum(terms.values()))
+        return self._observation(), reward, terminated, truncated, self._info(terms)
+
+    # ------------------------------------------------------------------ ADAS, traffic, physics
+    def _command_lane_change(self, direction):
+        """Start, continue or abort the ego's lane change. False if it is a violation."""
+        changing = self.lane_to[0] != self.lane_from[0]
+        if changing:
+            if np.sign(self.lane_to[0] - self.lane_from[0]) != direction:
+                # Abort: steer back. Swapping the lanes and mirroring the progress keeps the
+                # lateral position where it is; the manoeuvre then runs back to the old lane.
+                self.lane_from[0], self.lane_to[0] = self.lane_to[0], self.lane_from[0]
+                self.progress[0] = 1.0 - self.progress[0]
+            return True
+        target = self.lane_from[0] + direction
+        if not 0 <= target < self.lanes:
+            return False
+        self.lane_to[0] = target
+        self.progress[0] = 0.0
+        return True
+
+    def _physics_substep(self):
+        """IDM for every vehicle, then the lateral manoeuvres, then the poses."""
+        dt = self.dt
+        acc = idm_acceleration(self.v, self.v0, *self._leader_gaps())
+        self.v = np.maximum(self.v + acc * dt, 0.0)
+        self.x = self.x + self.v * dt
+        changing = self.lane_to != self.lane_from
+        if changing.any():
+            duration = self.config["lane_change_seconds"]
+            self.progress = np.where(changing, np.minimum(self.progress + dt / duration, 1.0), 1.0)
+            done = changing & (self.progress >= 1.0)
+            if done.any():
+                self.lane_from = np.where(done, self.lane_to, self.lane_from)
+                self._find_leaders()
+            p = self.progress
+            lateral_speed = ((self.lane_to - self.lane_from) * self.lane_width
+                             * 6.0 * p * (1.0 - p) / duration)
+            self.heading = np.arctan2(lateral_speed, np.maximum(self.v, 0.1))
+        elif self.heading.any():
+            self.heading = np.zeros_like(self.x)
+        self.y = self._lateral_position()
+        self.time += dt
+
+    def _lateral_position(self):
+        w = self.lane_width
+        y_from = (self.lane_from + 0.5) * w
+        y_to = (self.lane_to + 0.5) * w
+        return y_from + (y_to - y_from) * smoothstep(self.progress)
+
+    def _occupancy(self):
+        """Bit mask of the lanes each vehicle occupies: its lane, and during a lane change
+        also the lane it is moving to (bit k set = lane k)."""
+        return (1 << self.lane_from) | (1 << self.lane_to)
+
+    def _find_leaders(self):
+        """Find each vehicle's leader: the nearest vehicle ahead occupying one of its lanes.
+
+        O(n²) in numpy, n ≈ 30: cheaper than sorting per lane in Python. Called at the start
+        of each decision step and whenever a lane change starts or completes. In between the
+        leaders cannot change: occupancy only changes then, and IDM keeps every vehicle
+        behind its leader in a lane they share.
+        """
+        occ = self._occupancy()
+        dx = self.x[None, :] - self.x[:, None]  # dx[i, j] = x_j − x_i
+        dx[((occ[None, :] & occ[:, None]) == 0) | (dx <= 0.0)] = np.inf
+        self._lead = np.argmin(dx, axis=1)
+        self._has_lead = np.isfinite(dx[self._index, self._lead])
+
+    def _leader_gaps(self):
+        """Bumper gap to (inf if none) and speed of each vehicle's leader."""
+        gap = np.where(self._has_lead, self.x[self._lead] - self.x - CAR_LENGTH, np.inf)
+        return gap, self.v[self._lead]
+
+    def _traffic_lane_changes(self):
+        """MOBIL for every other vehicle not already changing lanes (politeness 0).
+
+        A vehicle moves to the side lane that gives the largest gain in its own IDM
+        acceleration, if that gain exceeds MOBIL_GAIN and neither it nor its new follower
+        would have to brake harder than MOBIL_SAFE_BRAKE (which also rules out any overlap
+        with a vehicle in that lane). Both sides are evaluated at once: row r < n of the
+        matrices below is vehicle r looking right, row n + r the same vehicle looking left.
+        """
+        n = len(self.x)
+        idle = self.lane_to == self.lane_from
+        idle[0] = False  # the ego is the supervisor's
+        if not idle.any():
+            return
+        acc_now = idm_acceleration(self.v, self.v0, *self._leader_gaps())
+        target = np.concatenate([self.lane_from - 1, self.lane_from + 1])
+        me = np.concatenate([self._index, self._index])
+        ok = np.tile(idle, 2) & (target >= 0) & (target < self.lanes)
+        in_target = ((self._occupancy()[None, :] >> np.maximum(target, 0)[:, None]) & 1) == 1
+        dx = self.x[None, :] - self.x[me][:, None]  # dx[r, j] = x_j − x_(vehicle of row r)
+        ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
+        behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
+        rows = np.arange(2 * n)
+        lead = np.argmin(ahead, axis=1)
+        follower = np.argmin(behind, axis=1)
+        v, v0 = self.v[me], self.v0[me]
+        acc_new = idm_acceleration(v, v0, ahead[rows, lead] - CAR_LENGTH, self.v[lead])
+        acc_follower = idm_acceleration(self.v[follower], self.v0[follower],
+                                        behind[rows, follower] - CAR_LENGTH, v)
+        safe = (acc_new >= -MOBIL_SAFE_BRAKE) & (
+            np.isinf(behind[rows, follower]) | (acc_follower >= -MOBIL_SAFE_BRAKE))
+        gain = np.where(ok & safe, acc_new - np.tile(acc_now, 2), -np.inf).reshape(2, n)
+        side = np.argmax(gain, axis=0)  # 0 right, 1 left; ties go right (keep-right habit)
+        start = gain[side, self._index] > MOBIL_GAIN
+        if start.any():
+            self.lane_to = np.where(start, self.lane_from + 2 * side - 1, self.lane_to)
+            self.progress = np.where(start, 0.0, self.progress)
+            self._find_leaders()
+
+    def _recycle_traffic(self):
+        """Move vehicles that left the traffic window to its other end, where there is room."""
+        c = self.config
+        rel = self.x[1:] - self.x[0]
+        far = np.flatnonzero((rel < -c["traffic_behind"]) | (rel > c["traffic_ahead"])) + 1
+        rng = self.np_random
+        lo, hi = c["traffic_kmh"]
+        for i in far:
+            if self.x[i] < self.x[0]:
+                x_new = self.x[0] + c["traffic_ahead"] - rng.uniform(0.0, 40.0)
+            else:
+                x_new = self.x[0] - c["traffic_behind"] + rng.uniform(0.0, 40.0)
+            for lane in rng.permutation(self.lanes):
+                in_lane = (self.lane_from == lane) | (self.lane_to == lane)
+                in_lane[i] = False
+                if np.all(np.abs(self.x[in_lane] - x_new) >= RESPAWN_GAP):
+                    self.x[i] = x_new
+                    self.lane_from[i] = self.lane_to[i] = lane
+                    self.progress[i] = 1.0
+                    self.v0[i] = rng.uniform(lo, hi) * KMH
+                    self.v[i] = self.v0[i]
+                    break
+            # No free lane: the vehicle stays where it is and is tried again next step.
+        if len(far):
+            self.y = self._lateral_position()
+
+    # ------------------------------------------------------------------ the observation
+    def _ego_lane(self):
+        """The lane that holds the ego's centre."""
+        return min(max(int(self.y[0] // self.lane_width), 0), self.lanes - 1)
+
+    def _observation(self):
+        ranges = self.lidar.scan(self.space, (self.x[0], self.y[0]), self.heading[0],
+                                 exclude=CAT_EGO)
+        lane = self._ego_lane()
+        r = self.lidar.max_range
+        occ = self._occupancy()[1:]
+        dx = self.x[1:] - self.x[0]
+        # The vehicle ahead in the ego's lane: bumper gap and speed.
+        ahead = np.where(((occ >> lane) & 1 == 1) & (dx > 0.0), dx, np.inf)
+        j = int(np.argmin(ahead)) if len(ahead) else 0
+        gap = float(ahead[j]) - CAR_LENGTH if len(ahead) else math.inf
+        front = 1.0 if gap < IDM_MIN_GAP + IDM_TIME_GAP * self.v[0] else 0.0
+        if gap < r:
+            forward_distance, forward_speed = max(gap, 0.0) / r, min(self.v[1 + j] / self.v_max, 1.0)
+        else:
+            forward_distance, forward_speed = 1.0, 1.0
+        # Side warnings: no lane there, or a vehicle in that lane inside the zone a lane
+        # change of about two seconds needs: a car length plus 3 m either side of the ego,
+        # stretched by 2 s of any closing speed (a faster car behind, a slower car ahead).
+        dv = self.v[1:] - self.v[0]
+        near = ((dx > -(CAR_LENGTH + 3.0 + 2.0 * np.maximum(dv, 0.0)))
+                & (dx < CAR_LENGTH + 3.0 + 2.0 * np.maximum(-dv, 0.0)))
+        near_lanes = int(np.bitwise_or.reduce(occ[near])) if near.any() else 0
+        left = 1.0 if lane + 1 >= self.lanes or (near_lanes >> (lane + 1)) & 1 else 0.0
+        right = 1.0 if lane == 0 or (near_lanes >> (lane - 1)) & 1 else 0.0
+        obs = np.empty(self.observation_space.shape, dtype=np.float32)
+        obs[:-6] = ranges / r
+        obs[-6:] = (left, right, front, forward_distance, forward_speed,
+                    min(self.v[0] / self.v_max, 1.0))
+        return obs
+
+    # ------------------------------------------------------------------ the reward and the info
+    def _reward_terms(self, lane_change, violation, passed, collided):
+        """The paper's reward terms for one decision step (see the module docstring)."""
+        terms = dict.fromkeys(REWARD_TERMS, 0.0)
+        terms["reward_longitudinal"] = float(np.clip(
+            (self.v[0] - self.v_min) / (self.v_max - self.v_min), 0.0, 1.0))
+        if lane_change:
+            terms["reward_lane_change"] = -0.5
+        if violation:
+            terms["reward_violation"] = -0.1
+        terms["reward_overtake"] = 0.5 * passed
+        if collided:
+            terms["reward_collision"] = -10.0
+        return terms
+
+    def _info(self, terms):
+        info = dict(terms)
+        info.update(self.counters)
+        info.update(speed=float(self.v[0] / KMH), set_speed=float(self.v0[0] / KMH),
+                    lane=self._ego_lane(), distance=float(self.x[0] - self.start_x),
+                    time=self.time)
+        return info
+
+    # ------------------------------------------------------------------ validation
     def _validate_config(self):
         c = self.config
 
@@ -300,7 +666,7 @@ class Highway:
                 f"{c['traffic_behind'] + c['traffic_ahead']:g} m traffic window, "
                 "minus the ego's clearance)")
 
-    # ------------------------------------------------------------------ pymunk world
+    # ------------------------------------------------------------------ the pymunk world
     def _build_space(self):
         """One pymunk space for the life of the env: guard rails and one box per vehicle.
 
@@ -374,356 +740,6 @@ class Highway:
     def _on_touch(self, arbiter, space, data):
         self._touched = True
 
-    # ------------------------------------------------------------------ reset
-    def _reset_slots(self, lanes, ego_lane):
-        """Candidate (lane, x) places for traffic at reset, relative to an ego at x = 0.
-
-        Slots are SPAWN_SPACING apart in each lane; none lies within 40 m ahead / 30 m behind
-        the ego in its own lane, nor within 12 m of it in any lane, so the ego starts with room.
-        """
-        c = self.config
-        xs = np.arange(-c["traffic_behind"] + SPAWN_JITTER, c["traffic_ahead"] - SPAWN_JITTER,
-                       SPAWN_SPACING)
-        slots = []
-        for lane in range(lanes):
-            for x in xs:
-                if abs(x) < 12.0 or (lane == ego_lane and -30.0 < x < 40.0):
-                    continue
-                slots.append((lane, float(x)))
-        return slots
-
-    def reset(self, *, seed=None, options=None):
-        """Start an episode. Returns ``(observation, info)``.
-
-        ``seed`` re-seeds the env's generator (``np_random``); None continues it (the first
-        reset without a seed draws one from the OS, as gymnasium does). ``options`` may hold:
-
-        * ``ego_lane``: the ego's starting lane (default: drawn at random);
-        * ``ego_speed_kmh``: its starting speed and set-speed (default ``start_speed_kmh``);
-        * ``traffic``: a hand-built scene instead of random traffic, a list of exactly
-          ``vehicles`` entries ``(lane, x, speed_kmh)``: x in metres relative to the ego,
-          each vehicle starting at its desired speed. Used by tests and exercises.
-        """
-        if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise ValueError(f"seed must be a whole number >= 0 or None, got {seed!r}")
-            self.np_random = np.random.default_rng(int(seed))
-        rng = self.np_random
-        options = dict(options or {})
-        allowed = ["ego_lane", "ego_speed_kmh", "traffic"]
-        unknown = sorted(set(options) - set(allowed))
-        if unknown:
-            raise ValueError(f"unknown reset options {unknown}; allowed: {allowed}")
-        c = self.config
-        ego_lane = options.get("ego_lane")
-        if ego_lane is None:
-            ego_lane = int(rng.integers(self.lanes))
-        elif _as_action(ego_lane, self.lanes) is None:
-            raise ValueError(f"ego_lane must be a lane in 0..{self.lanes - 1}, got {ego_lane!r}")
-        ego_lane = int(ego_lane)
-        ego_speed = options.get("ego_speed_kmh", c["start_speed_kmh"])
-        if not (isinstance(ego_speed, (int, float, np.number))
-                and c["speed_min_kmh"] <= ego_speed <= c["speed_max_kmh"]):
-            raise ValueError(f"ego_speed_kmh must lie in [{c['speed_min_kmh']}, "
-                             f"{c['speed_max_kmh']}], got {ego_speed!r}")
-
-        n = self.n_vehicles + 1
-        self._index = np.arange(n)
-        self.x = np.zeros(n)
-        self.lane_from = np.zeros(n, dtype=np.int64)
-        self.lane_from[0] = ego_lane
-        self.v0 = np.empty(n)               # desired speeds; the ego's is its set-speed
-        self.v0[0] = ego_speed * KMH
-        if options.get("traffic") is not None:
-            self._place_scene(options["traffic"])
-        else:
-            slots = self._reset_slots(self.lanes, ego_lane)
-            chosen = rng.choice(len(slots), size=self.n_vehicles, replace=False)
-            for i, s in enumerate(chosen, start=1):
-                self.lane_from[i], self.x[i] = slots[s]
-            self.x[1:] += rng.uniform(-SPAWN_JITTER, SPAWN_JITTER, self.n_vehicles)
-            lo, hi = c["traffic_kmh"]
-            self.v0[1:] = rng.uniform(lo, hi, self.n_vehicles) * KMH
-        self.lane_to = self.lane_from.copy()
-        self.progress = np.ones(n)          # 1 = not changing lanes
-        self.v = self.v0.copy()
-        self.heading = np.zeros(n)
-        self.y = self._lateral_position()
-
-        self.steps = 0
-        self.time = 0.0
-        self.start_x = 0.0
-        self.counters = dict(lane_changes=0, lane_change_decisions=0, overtakes=0,
-                             violations=0, collision=False)
-        self.ego_lane = ego_lane
-        self._sync_space()
-        self._touched = False
-        self._needs_reset = False
-        obs = self._observation()
-        return obs, self._info(dict.fromkeys(REWARD_TERMS, 0.0))
-
-    def _place_scene(self, traffic):
-        """Put the other vehicles where a hand-built scene says (see `reset`)."""
-        try:
-            rows = [(int(lane), float(x), float(kmh)) for lane, x, kmh in traffic]
-        except (TypeError, ValueError):
-            raise ValueError("traffic must be a list of (lane, x, speed_kmh) triples, "
-                             f"got {traffic!r}") from None
-        if len(rows) != self.n_vehicles:
-            raise ValueError(f"traffic has {len(rows)} vehicles but the env was built with "
-                             f"vehicles={self.n_vehicles}")
-        for i, (lane, x, kmh) in enumerate(rows, start=1):
-            if not (0 <= lane < self.lanes and math.isfinite(x) and math.isfinite(kmh)
-                    and kmh >= 0):
-                raise ValueError(f"traffic entry {i - 1} {rows[i - 1]}: lane must be in "
-                                 f"0..{self.lanes - 1}, x finite, speed_kmh >= 0")
-            self.lane_from[i], self.x[i], self.v0[i] = lane, x, kmh * KMH
-        for lane in range(self.lanes):  # the ego (x = 0) included
-            xs = np.sort(self.x[self.lane_from == lane])
-            if np.any(np.diff(xs) < CAR_LENGTH):
-                raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in "
-                                 f"lane {lane}")
-
-    # ------------------------------------------------------------------ step
-    def step(self, action):
-        """Advance one decision step. Returns ``(obs, reward, terminated, truncated, info)``."""
-        if self._needs_reset:
-            raise RuntimeError("call reset() before step(), and again after an episode ends "
-                               "(terminated or truncated)")
-        a = _as_action(action, len(ACTION_NAMES))
-        if a is None:
-            valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
-            raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
-        c = self.config
-        terms = dict.fromkeys(REWARD_TERMS, 0.0)
-
-        # The supervisor's decision: set-speed or lane-change command for the ego.
-        if a == ACCELERATE:
-            self.v0[0] = min(self.v0[0] + c["speed_step_kmh"] * KMH, self.v_max)
-        elif a == DECELERATE:
-            self.v0[0] = max(self.v0[0] - c["speed_step_kmh"] * KMH, self.v_min)
-        elif a in (LEFT, RIGHT):
-            if self._command_lane_change(+1 if a == LEFT else -1):
-                self.counters["lane_change_decisions"] += 1
-                terms["reward_lane_change"] = -0.5
-            else:
-                self.counters["violations"] += 1
-                terms["reward_violation"] = -0.1
-
-        self._recycle_traffic()
-        self._find_leaders()
-        if self.steps % self.mobil_every == 0:
-            self._traffic_lane_changes()
-        ahead_before = self.x[1:] > self.x[0]
-        for _ in range(self.substeps):
-            self._physics_substep()
-            self._sync_space()
-            if self._touched:  # pymunk saw the ego touch another vehicle
-                break
-        collided = self._touched
-        self.steps += 1
-
-        passed = int(np.count_nonzero(ahead_before & (self.x[1:] <= self.x[0])))
-        self.counters["overtakes"] += passed
-        terms["reward_overtake"] = 0.5 * passed
-        lane = self._ego_lane()
-        if lane != self.ego_lane:
-            self.counters["lane_changes"] += 1
-            self.ego_lane = lane
-        terms["reward_longitudinal"] = float(np.clip(
-            (self.v[0] - self.v_min) / (self.v_max - self.v_min), 0.0, 1.0))
-        if collided:
-            self.counters["collision"] = True
-            terms["reward_collision"] = -10.0
-        terminated = collided
-        distance = self.x[0] - self.start_x
-        truncated = not terminated and (
-            self.steps >= self.max_steps
-            or (c["episode_distance"] is not None and distance >= c["episode_distance"]))
-        self._needs_reset = terminated or truncated
-        reward = float(sum(terms.values()))
-        return self._observation(), reward, terminated, truncated, self._info(terms)
-
-    def _command_lane_change(self, direction):
-        """Start, continue or abort the ego's lane change. False if it is a violation."""
-        changing = self.lane_to[0] != self.lane_from[0]
-        if changing:
-            if np.sign(self.lane_to[0] - self.lane_from[0]) != direction:
-                # Abort: steer back. Swapping the lanes and mirroring the progress keeps the
-                # lateral position where it is; the manoeuvre then runs back to the old lane.
-                self.lane_from[0], self.lane_to[0] = self.lane_to[0], self.lane_from[0]
-                self.progress[0] = 1.0 - self.progress[0]
-            return True
-        target = self.lane_from[0] + direction
-        if not 0 <= target < self.lanes:
-            return False
-        self.lane_to[0] = target
-        self.progress[0] = 0.0
-        return True
-
-    # ------------------------------------------------------------------ traffic and physics
-    def _lateral_position(self):
-        w = self.lane_width
-        y_from = (self.lane_from + 0.5) * w
-        y_to = (self.lane_to + 0.5) * w
-        return y_from + (y_to - y_from) * smoothstep(self.progress)
-
-    def _occupancy(self):
-        """Bit mask of the lanes each vehicle occupies: its lane, and during a lane change
-        also the lane it is moving to (bit k set = lane k)."""
-        return (1 << self.lane_from) | (1 << self.lane_to)
-
-    def _find_leaders(self):
-        """Find each vehicle's leader: the nearest vehicle ahead occupying one of its lanes.
-
-        O(n²) in numpy, n ≈ 30: cheaper than sorting per lane in Python. Called at the start
-        of each decision step and whenever a lane change starts or completes. In between the
-        leaders cannot change: occupancy only changes then, and IDM keeps every vehicle
-        behind its leader in a lane they share.
-        """
-        occ = self._occupancy()
-        dx = self.x[None, :] - self.x[:, None]  # dx[i, j] = x_j − x_i
-        dx[((occ[None, :] & occ[:, None]) == 0) | (dx <= 0.0)] = np.inf
-        self._lead = np.argmin(dx, axis=1)
-        self._has_lead = np.isfinite(dx[self._index, self._lead])
-
-    def _leader_gaps(self):
-        """Bumper gap to (inf if none) and speed of each vehicle's leader."""
-        gap = np.where(self._has_lead, self.x[self._lead] - self.x - CAR_LENGTH, np.inf)
-        return gap, self.v[self._lead]
-
-    def _physics_substep(self):
-        """IDM for every vehicle, then the lateral manoeuvres, then the poses."""
-        dt = self.dt
-        acc = idm_acceleration(self.v, self.v0, *self._leader_gaps())
-        self.v = np.maximum(self.v + acc * dt, 0.0)
-        self.x = self.x + self.v * dt
-        changing = self.lane_to != self.lane_from
-        if changing.any():
-            duration = self.config["lane_change_seconds"]
-            self.progress = np.where(changing, np.minimum(self.progress + dt / duration, 1.0), 1.0)
-            done = changing & (self.progress >= 1.0)
-            if done.any():
-                self.lane_from = np.where(done, self.lane_to, self.lane_from)
-                self._find_leaders()
-            p = self.progress
-            lateral_speed = ((self.lane_to - self.lane_from) * self.lane_width
-                             * 6.0 * p * (1.0 - p) / duration)
-            self.heading = np.arctan2(lateral_speed, np.maximum(self.v, 0.1))
-        elif self.heading.any():
-            self.heading = np.zeros_like(self.x)
-        self.y = self._lateral_position()
-        self.time += dt
-
-    def _traffic_lane_changes(self):
-        """MOBIL for every other vehicle not already changing lanes (politeness 0).
-
-        A vehicle moves to the side lane that gives the largest gain in its own IDM
-        acceleration, if that gain exceeds MOBIL_GAIN and neither it nor its new follower
-        would have to brake harder than MOBIL_SAFE_BRAKE (which also rules out any overlap
-        with a vehicle in that lane). Both sides are evaluated at once: row r < n of the
-        matrices below is vehicle r looking right, row n + r the same vehicle looking left.
-        """
-        n = len(self.x)
-        idle = self.lane_to == self.lane_from
-        idle[0] = False  # the ego is the supervisor's
-        if not idle.any():
-            return
-        acc_now = idm_acceleration(self.v, self.v0, *self._leader_gaps())
-        target = np.concatenate([self.lane_from - 1, self.lane_from + 1])
-        me = np.concatenate([self._index, self._index])
-        ok = np.tile(idle, 2) & (target >= 0) & (target < self.lanes)
-        in_target = ((self._occupancy()[None, :] >> np.maximum(target, 0)[:, None]) & 1) == 1
-        dx = self.x[None, :] - self.x[me][:, None]  # dx[r, j] = x_j − x_(vehicle of row r)
-        ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
-        behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
-        rows = np.arange(2 * n)
-        lead = np.argmin(ahead, axis=1)
-        follower = np.argmin(behind, axis=1)
-        v, v0 = self.v[me], self.v0[me]
-        acc_new = idm_acceleration(v, v0, ahead[rows, lead] - CAR_LENGTH, self.v[lead])
-        acc_follower = idm_acceleration(self.v[follower], self.v0[follower],
-                                        behind[rows, follower] - CAR_LENGTH, v)
-        safe = (acc_new >= -MOBIL_SAFE_BRAKE) & (
-            np.isinf(behind[rows, follower]) | (acc_follower >= -MOBIL_SAFE_BRAKE))
-        gain = np.where(ok & safe, acc_new - np.tile(acc_now, 2), -np.inf).reshape(2, n)
-        side = np.argmax(gain, axis=0)  # 0 right, 1 left; ties go right (keep-right habit)
-        start = gain[side, self._index] > MOBIL_GAIN
-        if start.any():
-            self.lane_to = np.where(start, self.lane_from + 2 * side - 1, self.lane_to)
-            self.progress = np.where(start, 0.0, self.progress)
-            self._find_leaders()
-
-    def _recycle_traffic(self):
-        """Move vehicles that left the traffic window to its other end, where there is room."""
-        c = self.config
-        rel = self.x[1:] - self.x[0]
-        far = np.flatnonzero((rel < -c["traffic_behind"]) | (rel > c["traffic_ahead"])) + 1
-        rng = self.np_random
-        lo, hi = c["traffic_kmh"]
-        for i in far:
-            if self.x[i] < self.x[0]:
-                x_new = self.x[0] + c["traffic_ahead"] - rng.uniform(0.0, 40.0)
-            else:
-                x_new = self.x[0] - c["traffic_behind"] + rng.uniform(0.0, 40.0)
-            for lane in rng.permutation(self.lanes):
-                in_lane = (self.lane_from == lane) | (self.lane_to == lane)
-                in_lane[i] = False
-                if np.all(np.abs(self.x[in_lane] - x_new) >= RESPAWN_GAP):
-                    self.x[i] = x_new
-                    self.lane_from[i] = self.lane_to[i] = lane
-                    self.progress[i] = 1.0
-                    self.v0[i] = rng.uniform(lo, hi) * KMH
-                    self.v[i] = self.v0[i]
-                    break
-            # No free lane: the vehicle stays where it is and is tried again next step.
-        if len(far):
-            self.y = self._lateral_position()
-
-    # ------------------------------------------------------------------ observation and info
-    def _ego_lane(self):
-        """The lane that holds the ego's centre."""
-        return min(max(int(self.y[0] // self.lane_width), 0), self.lanes - 1)
-
-    def _observation(self):
-        ranges = self.lidar.scan(self.space, (self.x[0], self.y[0]), self.heading[0],
-                                 exclude=CAT_EGO)
-        lane = self._ego_lane()
-        r = self.lidar.max_range
-        occ = self._occupancy()[1:]
-        dx = self.x[1:] - self.x[0]
-        # The vehicle ahead in the ego's lane: bumper gap and speed.
-        ahead = np.where(((occ >> lane) & 1 == 1) & (dx > 0.0), dx, np.inf)
-        j = int(np.argmin(ahead)) if len(ahead) else 0
-        gap = float(ahead[j]) - CAR_LENGTH if len(ahead) else math.inf
-        front = 1.0 if gap < IDM_MIN_GAP + IDM_TIME_GAP * self.v[0] else 0.0
-        if gap < r:
-            forward_distance, forward_speed = max(gap, 0.0) / r, min(self.v[1 + j] / self.v_max, 1.0)
-        else:
-            forward_distance, forward_speed = 1.0, 1.0
-        # Side warnings: no lane there, or a vehicle in that lane inside the zone a lane
-        # change of about two seconds needs: a car length plus 3 m either side of the ego,
-        # stretched by 2 s of any closing speed (a faster car behind, a slower car ahead).
-        dv = self.v[1:] - self.v[0]
-        near = ((dx > -(CAR_LENGTH + 3.0 + 2.0 * np.maximum(dv, 0.0)))
-                & (dx < CAR_LENGTH + 3.0 + 2.0 * np.maximum(-dv, 0.0)))
-        near_lanes = int(np.bitwise_or.reduce(occ[near])) if near.any() else 0
-        left = 1.0 if lane + 1 >= self.lanes or (near_lanes >> (lane + 1)) & 1 else 0.0
-        right = 1.0 if lane == 0 or (near_lanes >> (lane - 1)) & 1 else 0.0
-        obs = np.empty(self.observation_space.shape, dtype=np.float32)
-        obs[:-6] = ranges / r
-        obs[-6:] = (left, right, front, forward_distance, forward_speed,
-                    min(self.v[0] / self.v_max, 1.0))
-        return obs
-
-    def _info(self, terms):
-        info = dict(terms)
-        info.update(self.counters)
-        info.update(speed=float(self.v[0] / KMH), set_speed=float(self.v0[0] / KMH),
-                    lane=self._ego_lane(), distance=float(self.x[0] - self.start_x),
-                    time=self.time)
-        return info
-
     # ------------------------------------------------------------------ rendering
     def render(self):
         """A top-down text picture: lanes as rows (leftmost on top), 2 m a character.
@@ -764,14 +780,13 @@ class Highway:
         return (_make_highway, (self.render_mode, self.config))
 
 
-REWARD_TERMS = ("reward_longitudinal", "reward_lane_change", "reward_overtake",
-                "reward_violation", "reward_collision")
-
-
 def _make_highway(render_mode, config):
     return Highway(render_mode=render_mode, **config)
 
 
+# ----------------------------------------------------------------------------------------------
+# The command line, and the helpers the other command lines share (expert.py, ailrs.py)
+# ----------------------------------------------------------------------------------------------
 def simple_policy(obs):
     """A deliberately naive driver for the demo: speed up, pass slow cars on a free side."""
     left, right, front = obs[-6], obs[-5], obs[-4]

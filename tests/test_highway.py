@@ -388,32 +388,29 @@ def test_bad_reset_arguments():
         Highway(render_mode="human")
 
 
+def drive_randomly(env, seed, rng):
+    """One episode of random actions, checking every step's output; returns its length."""
+    env.reset(seed=seed)
+    steps, done = 0, False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
+        steps += 1
+        done = terminated or truncated
+        assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
+        assert math.isfinite(reward)
+        assert all(math.isfinite(float(v)) for v in info.values())
+    return steps
+
+
 def test_fuzz_random_actions_many_seeds():
-    env = Highway()
     rng = np.random.default_rng(123)
-    steps = 0
-    for seed in range(30):
-        obs, _ = env.reset(seed=seed)
-        done = False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
-            steps += 1
-            done = terminated or truncated
-            assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
-            assert math.isfinite(reward)
-            assert all(math.isfinite(float(v)) for v in info.values())
+    env = Highway()
+    steps = sum(drive_randomly(env, seed, rng) for seed in range(30))
     assert steps >= 1500
     # and more on other configurations
     for config in (dict(lanes=2, vehicles=12), dict(lanes=6, vehicles=40, n_rays=16)):
         env = Highway(**config)
-        for seed in range(6):
-            env.reset(seed=100 + seed)
-            done = False
-            while not done:
-                obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
-                steps += 1
-                done = terminated or truncated
-                assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
+        steps += sum(drive_randomly(env, 100 + seed, rng) for seed in range(6))
     assert steps >= 3000
 
 
