@@ -675,7 +675,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
                                                           iters)
         if workers > 1 and t < iters:
             pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
-        collect = functools.partial(_collect, env_instance, pool, config["max_steps"])
+        collect = functools.partial(_collect, env_instance, pool, workers, config["max_steps"], {})
         record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
         theta, stat, disc = algorithm_1(
             collect, demo_obs, demo_actions, t, theta, stat, disc, rng, iters=iters,
@@ -772,35 +772,102 @@ class _IterationRecorder:
 
 
 # The rollouts of an iteration, in this process or in worker processes. Each worker owns one
-# environment, made (or unpickled) once in `_init_worker`; this global is assigned only inside
-# worker processes, never in the parent and never at import.
-_worker_env = None
+# environment, made (or unpickled) once in `_init_worker`, and the batches it makes of it; this
+# global is assigned only inside worker processes, never in the parent and never at import.
+_worker = None
 
 
-def _collect(env, pool, max_steps, thetas, mu, sigma, seeds):
-    """`collect` for `algorithm_1`: one Rollout per (theta, env seed), in order."""
+def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
+    """`collect` for `algorithm_1`: one Rollout per (theta, env seed), in order.
+
+    An env that can step many episodes at once (it has ``batch_of(size)``, as the highway
+    does) runs them as one batch (`rollout_batch`), each worker process a share; any other
+    env runs them one by one (`rollout`). The Rollouts are the same, bit for bit, either way.
+    `batches` keeps the batches made so far, by size, for the next iteration.
+    """
     tasks = [(theta, mu, sigma, seed, max_steps) for theta, seed in zip(thetas, seeds)]
     if pool is None:
-        return [_run_task(env, task) for task in tasks]
-    return pool.map(_run_task_in_worker, tasks)
+        return _run_tasks(env, batches, tasks)
+    rollouts = [None] * len(tasks)   # worker i runs tasks i, i + workers, i + 2 workers, ...
+    shares = pool.map(_run_tasks_in_worker, [tasks[i::workers] for i in range(workers)])
+    for i, share in enumerate(shares):
+        rollouts[i::workers] = share
+    return rollouts
 
 
 def _init_worker(env):
     """Pool initializer: make this worker's own environment; leave Ctrl-C to the parent."""
-    global _worker_env
+    global _worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _worker_env = _resolve_env(env)[0]
+    _worker = (_resolve_env(env)[0], {})
 
 
-def _run_task(env, task):
-    """Run one rollout task (theta, mu, sigma, seed, max_steps) in `env`."""
-    theta, mu, sigma, seed, max_steps = task
-    return rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
+def _run_tasks(env, batches, tasks):
+    """Run rollout tasks (theta, mu, sigma, seed, max_steps) in `env`, batched if it can."""
+    if not tasks:
+        return []
+    if not callable(getattr(env, "batch_of", None)):
+        return [rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
+                for theta, mu, sigma, seed, max_steps in tasks]
+    if len(tasks) not in batches:
+        batches[len(tasks)] = env.batch_of(len(tasks))
+    policies = [LinearPolicy(theta, mu, sigma) for theta, mu, sigma, _, _ in tasks]
+    return rollout_batch(batches[len(tasks)], policies, seeds=[task[3] for task in tasks],
+                         max_steps=tasks[0][4])
 
 
-def _run_task_in_worker(task):
-    """Run one rollout task in this worker's environment."""
-    return _run_task(_worker_env, task)
+def _run_tasks_in_worker(tasks):
+    """Run a share of an iteration's rollout tasks in this worker's environment."""
+    return _run_tasks(*_worker, tasks)
+
+
+def rollout_batch(batch, policies, *, seeds, max_steps=None):
+    """`rollout` of policies[b] from seeds[b] for every b, in lockstep in a batch env.
+
+    `batch` steps len(policies) episodes at once: reset(seeds) -> (observations (B, n), info)
+    and step(actions (B,)) -> (observations, rewards, terminated, truncated, info), with an
+    ended episode left as it is until the next reset, and info_of(b, info) giving episode b's
+    info dict (`highway.HighwayBatch` is one). The policies' scores are one batched matrix
+    product; numpy computes it exactly as B separate `LinearPolicy.act` would, so the
+    Rollouts equal those of `rollout`, bit for bit (a test checks it).
+    """
+    if max_steps is not None:
+        max_steps = _check_int("max_steps", max_steps, 1)
+    n = policies[0].n_features
+    weights = np.stack([policy._weights for policy in policies])    # (B, p, n)
+    offsets = np.stack([policy._offset for policy in policies])     # (B, p)
+    obs, _ = batch.reset(seeds=[None if seed is None else int(seed) for seed in seeds])
+    obs = _check_array("an observation of the env",
+                       np.asarray(obs, dtype=np.float64).reshape(len(policies), -1),
+                       (len(policies), n))
+    running = np.ones(len(policies), dtype=bool)
+    states, actions = [], []                     # per step: (B, n) and (B,), for every episode
+    env_returns = [0.0] * len(policies)
+    lengths = np.zeros(len(policies), dtype=np.int64)
+    last_infos = [None] * len(policies)
+    while running.any():
+        action = np.argmax(np.matmul(weights, obs[:, :, None])[:, :, 0] - offsets, axis=1)
+        states.append(obs)
+        actions.append(np.where(running, action, -1))
+        obs, rewards, terminated, truncated, info = batch.step(action)
+        lengths += running
+        ended = running & (terminated | truncated)
+        if max_steps is not None:
+            ended |= running & (lengths >= max_steps)
+        for b in np.flatnonzero(running):
+            env_returns[b] += float(rewards[b])
+            if ended[b]:
+                last_infos[b] = batch.info_of(b, info)
+        running &= ~ended
+        obs = np.asarray(obs, dtype=np.float64).reshape(len(policies), n)
+    states, actions = np.stack(states, axis=1), np.stack(actions, axis=1)   # (B, T_max, ...)
+    rollouts = []
+    for b in range(len(policies)):
+        observations = _check_array("an observation of the env", states[b, :lengths[b]],
+                                    (None, n))
+        rollouts.append(Rollout(observations, actions[b, :lengths[b]].astype(np.int64),
+                                env_returns[b], int(lengths[b]), last_infos[b]))
+    return rollouts
 
 
 def _resolve_env(env):

@@ -70,6 +70,7 @@ Run ``python highway.py`` to watch a short drive in the terminal.
 """
 
 import argparse
+import functools
 import math
 import sys
 import time
@@ -106,6 +107,10 @@ MOBIL_SAFE_BRAKE = 2.0   # m/s², the new follower may not have to brake harder 
 SPAWN_SPACING = 20.0     # m between reset slots (each jittered by at most ±SPAWN_JITTER)
 SPAWN_JITTER = 5.0
 RESPAWN_GAP = 25.0       # m free on both sides of a recycled vehicle in its new lane
+
+# Two 5 m × 2 m boxes can touch only if their centres are closer than their two half-diagonals,
+# 2 × 2.69 m; below this distance from the ego, a substep's poses go to pymunk (see _sync_needed).
+CONTACT_RADIUS = 2.0 * math.hypot(CAR_LENGTH / 2, CAR_WIDTH / 2) + 1.0
 
 # pymunk shape-filter categories.
 CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100
@@ -214,24 +219,37 @@ def smoothstep(p):
 
 
 # ----------------------------------------------------------------------------------------------
-# The environment
+# The environment: B episodes stepped together (`HighwayBatch`), and one (`Highway`)
 # ----------------------------------------------------------------------------------------------
-class Highway:
-    """The highway environment, gymnasium-style (see the module docstring).
+class HighwayBatch:
+    """``size`` independent episodes of the highway, stepped in lockstep (see the module docstring).
 
-    Every keyword of ``DEFAULTS`` can be given: ``Highway(lanes=4, vehicles=50, ...)``.
-    ``render_mode`` is None or ``"ansi"`` (``render()`` then returns a text picture).
+    The numpy state carries a leading episode axis: ``x[b, i]`` is vehicle i (0 the ego) of
+    episode b, and every update of the traffic, the ego's ADAS functions, the observation's
+    extras and the reward is one numpy operation over all the episodes. Each episode keeps its
+    own pymunk space and its own random generator, so its collisions, its LIDAR and its traffic
+    are exactly those of a single `Highway` reset with the same seed. This is the only
+    implementation of the dynamics: `Highway` is a batch of one.
+
+    An episode that ends (terminated or truncated) stays ended, its rows frozen, until it is
+    reset; `step` ignores its action. `done` (B,) says which episodes need a reset.
+
+    Every keyword of ``DEFAULTS`` can be given; ``render_mode`` is None or ``"ansi"``.
     """
 
     metadata = {"render_modes": ["ansi"]}
 
     # ------------------------------------------------------------------ the config and the road
-    def __init__(self, render_mode=None, **config):
+    def __init__(self, size, render_mode=None, **config):
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+            raise ValueError(f"size (the number of episodes) must be a whole number >= 1, "
+                             f"got {size!r}")
         unknown = sorted(set(config) - set(DEFAULTS))
         if unknown:
             raise ValueError(f"unknown config keys {unknown}; allowed: {sorted(DEFAULTS)}")
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
+        self.size = int(size)
         self.render_mode = render_mode
         self.config = dict(DEFAULTS, **config)
         self._validate_config()
@@ -250,16 +268,58 @@ class Highway:
 
         self.action_space = Discrete(len(ACTION_NAMES))
         self.observation_space = Box(0.0, 1.0, (self.lidar.n_rays + len(OBSERVATION_EXTRAS),))
-        self.np_random = np.random.default_rng()
-        self._build_space()
-        self._needs_reset = True
+        self.np_random = [np.random.default_rng() for _ in range(self.size)]
+
+        B, n = self.size, self.n_vehicles + 1
+        self._index = np.arange(n)
+        self._episodes = np.arange(B)
+        self.x = np.zeros((B, n))                          # m along the road
+        self.y = np.zeros((B, n))                          # m across it
+        self.v = np.zeros((B, n))                          # m/s
+        self.v0 = np.zeros((B, n))                         # desired speeds; the ego's set-speed
+        self.heading = np.zeros((B, n))                    # rad
+        self.lane_from = np.zeros((B, n), dtype=np.int64)  # the lane a vehicle is in ...
+        self.lane_to = np.zeros((B, n), dtype=np.int64)    # ... and the one it moves to
+        self.progress = np.ones((B, n))                    # of a lane change; 1 = not changing
+        self._lead = np.zeros((B, n), dtype=np.int64)      # each vehicle's leader (see below)
+        self._has_lead = np.zeros((B, n), dtype=bool)
+        self.steps = np.zeros(B, dtype=np.int64)           # decision steps since the reset
+        self.time = np.zeros(B)                            # s since the reset
+        self.start_x = np.zeros(B)
+        self.ego_lane = np.zeros(B, dtype=np.int64)        # the lane counted at the last step
+        self.counters = {"lane_changes": np.zeros(B, dtype=np.int64),
+                         "lane_change_decisions": np.zeros(B, dtype=np.int64),
+                         "overtakes": np.zeros(B, dtype=np.int64),
+                         "violations": np.zeros(B, dtype=np.int64),
+                         "collision": np.zeros(B, dtype=bool)}
+        self.done = np.ones(B, dtype=bool)                 # needs a reset
+        self._ever_reset = np.zeros(B, dtype=bool)
+        self._obs = np.zeros((B,) + self.observation_space.shape, dtype=np.float32)
+        self._build_spaces()
 
     # ------------------------------------------------------------------ reset
-    def reset(self, *, seed=None, options=None):
-        """Start an episode. Returns ``(observation, info)``.
+    def reset(self, seeds=None, options=None):
+        """Start every episode: episode b from ``seeds[b]`` (None continues its generator).
 
-        ``seed`` re-seeds the env's generator (``np_random``); None continues it (the first
-        reset without a seed draws one from the OS, as gymnasium does). ``options`` may hold:
+        Returns ``(observations (B, n_obs) float32, info)``, info a dict of (B,) arrays.
+        ``options`` is as for `reset_episode`, the same for every episode.
+        """
+        seeds = [None] * self.size if seeds is None else list(seeds)
+        if len(seeds) != self.size:
+            raise ValueError(f"seeds must hold one seed per episode ({self.size}); "
+                             f"got {len(seeds)}")
+        for b, seed in enumerate(seeds):
+            self.reset_episode(b, seed=seed, options=options, observe=False)
+        everyone = np.arange(self.size)
+        self._obs[everyone] = self._observations(everyone)
+        return self._obs.copy(), self._info(everyone, self._zero_terms())
+
+    def reset_episode(self, b, *, seed=None, options=None, observe=True):
+        """Start episode b alone. Returns its ``(observation, info)`` when ``observe``.
+
+        ``seed`` re-seeds the episode's generator (``np_random[b]``); None continues it (the
+        first reset without a seed draws one from the OS, as gymnasium does). ``options`` may
+        hold:
 
         * ``ego_lane``: the ego's starting lane (default: drawn at random);
         * ``ego_speed_kmh``: its starting speed and set-speed (default ``start_speed_kmh``);
@@ -270,8 +330,8 @@ class Highway:
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise ValueError(f"seed must be a whole number >= 0 or None, got {seed!r}")
-            self.np_random = np.random.default_rng(int(seed))
-        rng = self.np_random
+            self.np_random[b] = np.random.default_rng(int(seed))
+        rng = self.np_random[b]
         options = dict(options or {})
         allowed = ["ego_lane", "ego_speed_kmh", "traffic"]
         unknown = sorted(set(options) - set(allowed))
@@ -290,40 +350,40 @@ class Highway:
             raise ValueError(f"ego_speed_kmh must lie in [{c['speed_min_kmh']}, "
                              f"{c['speed_max_kmh']}], got {ego_speed!r}")
 
-        n = self.n_vehicles + 1
-        self._index = np.arange(n)
-        self.x = np.zeros(n)
-        self.lane_from = np.zeros(n, dtype=np.int64)
-        self.lane_from[0] = ego_lane
-        self.v0 = np.empty(n)               # desired speeds; the ego's is its set-speed
-        self.v0[0] = ego_speed * KMH
+        x, lane_from, v0 = np.zeros(self.n_vehicles + 1), np.zeros_like(self._index), np.empty(
+            self.n_vehicles + 1)
+        lane_from[0] = ego_lane
+        v0[0] = ego_speed * KMH
         if options.get("traffic") is not None:
-            self._place_scene(options["traffic"])
+            self._place_scene(options["traffic"], x, lane_from, v0)
         else:
             slots = self._reset_slots(self.lanes, ego_lane)
             chosen = rng.choice(len(slots), size=self.n_vehicles, replace=False)
             for i, s in enumerate(chosen, start=1):
-                self.lane_from[i], self.x[i] = slots[s]
-            self.x[1:] += rng.uniform(-SPAWN_JITTER, SPAWN_JITTER, self.n_vehicles)
+                lane_from[i], x[i] = slots[s]
+            x[1:] += rng.uniform(-SPAWN_JITTER, SPAWN_JITTER, self.n_vehicles)
             lo, hi = c["traffic_kmh"]
-            self.v0[1:] = rng.uniform(lo, hi, self.n_vehicles) * KMH
-        self.lane_to = self.lane_from.copy()
-        self.progress = np.ones(n)          # 1 = not changing lanes
-        self.v = self.v0.copy()
-        self.heading = np.zeros(n)
-        self.y = self._lateral_position()
+            v0[1:] = rng.uniform(lo, hi, self.n_vehicles) * KMH
+        self.x[b], self.lane_from[b], self.v0[b] = x, lane_from, v0
+        self.lane_to[b] = lane_from
+        self.progress[b] = 1.0
+        self.v[b] = v0
+        self.heading[b] = 0.0
+        self.y[b] = self._lateral_position()[b]
 
-        self.steps = 0
-        self.time = 0.0
-        self.start_x = 0.0
-        self.counters = dict(lane_changes=0, lane_change_decisions=0, overtakes=0,
-                             violations=0, collision=False)
-        self.ego_lane = ego_lane
-        self._sync_space()
-        self._touched = False
-        self._needs_reset = False
-        obs = self._observation()
-        return obs, self._info(dict.fromkeys(REWARD_TERMS, 0.0))
+        self.steps[b], self.time[b], self.start_x[b] = 0, 0.0, 0.0
+        for counter in self.counters.values():
+            counter[b] = 0
+        self.ego_lane[b] = ego_lane
+        self._sync(b)
+        self._touched[b] = False
+        self.done[b] = False
+        self._ever_reset[b] = True
+        if observe:
+            rows = np.array([b])
+            self._obs[b] = self._observations(rows)[0]
+            return self._obs[b].copy(), self._info(rows, self._zero_terms())
+        return None
 
     def _reset_slots(self, lanes, ego_lane):
         """Candidate (lane, x) places for traffic at reset, relative to an ego at x = 0.
@@ -342,8 +402,8 @@ class Highway:
                 slots.append((lane, float(x)))
         return slots
 
-    def _place_scene(self, traffic):
-        """Put the other vehicles where a hand-built scene says (see `reset`)."""
+    def _place_scene(self, traffic, x, lane_from, v0):
+        """Put the other vehicles where a hand-built scene says (see `reset_episode`)."""
         try:
             rows = [(int(lane), float(x), float(kmh)) for lane, x, kmh in traffic]
         except (TypeError, ValueError):
@@ -352,115 +412,154 @@ class Highway:
         if len(rows) != self.n_vehicles:
             raise ValueError(f"traffic has {len(rows)} vehicles but the env was built with "
                              f"vehicles={self.n_vehicles}")
-        for i, (lane, x, kmh) in enumerate(rows, start=1):
-            if not (0 <= lane < self.lanes and math.isfinite(x) and math.isfinite(kmh)
+        for i, (lane, xi, kmh) in enumerate(rows, start=1):
+            if not (0 <= lane < self.lanes and math.isfinite(xi) and math.isfinite(kmh)
                     and kmh >= 0):
                 raise ValueError(f"traffic entry {i - 1} {rows[i - 1]}: lane must be in "
                                  f"0..{self.lanes - 1}, x finite, speed_kmh >= 0")
-            self.lane_from[i], self.x[i], self.v0[i] = lane, x, kmh * KMH
+            lane_from[i], x[i], v0[i] = lane, xi, kmh * KMH
         for lane in range(self.lanes):  # the ego (x = 0) included
-            xs = np.sort(self.x[self.lane_from == lane])
+            xs = np.sort(x[lane_from == lane])
             if np.any(np.diff(xs) < CAR_LENGTH):
                 raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in "
                                  f"lane {lane}")
 
     # ------------------------------------------------------------------ step
-    def step(self, action):
-        """Advance one decision step. Returns ``(obs, reward, terminated, truncated, info)``."""
-        if self._needs_reset:
+    def step(self, actions):
+        """Advance every running episode one decision step; ended episodes are left as they are.
+
+        ``actions``: (B,) ints, one per episode (those of ended episodes are ignored).
+        Returns ``(observations (B, n_obs), rewards (B,), terminated (B,), truncated (B,),
+        info)``, info a dict of (B,) arrays; an ended episode's row repeats its last
+        observation with reward 0 and both flags False.
+        """
+        active = ~self.done
+        everyone = active.all()
+        if not active.any():
             raise RuntimeError("call reset() before step(), and again after an episode ends "
                                "(terminated or truncated)")
-        a = _as_action(action, len(ACTION_NAMES))
-        if a is None:
-            valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
-            raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
+        actions = self._check_actions(actions, active)
         c = self.config
 
-        # The supervisor's decision: set-speed or lane-change command for the ego.
-        lane_change = violation = False
-        if a == ACCELERATE:
-            self.v0[0] = min(self.v0[0] + c["speed_step_kmh"] * KMH, self.v_max)
-        elif a == DECELERATE:
-            self.v0[0] = max(self.v0[0] - c["speed_step_kmh"] * KMH, self.v_min)
-        elif a in (LEFT, RIGHT):
-            if self._command_lane_change(+1 if a == LEFT else -1):
-                self.counters["lane_change_decisions"] += 1
-                lane_change = True
-            else:
-                self.counters["violations"] += 1
-                violation = True
+        # The supervisor's decision: set-speed or lane-change command for each ego.
+        faster = active & (actions == ACCELERATE)
+        if faster.any():
+            self.v0[faster, 0] = np.minimum(self.v0[faster, 0] + c["speed_step_kmh"] * KMH,
+                                            self.v_max)
+        slower = active & (actions == DECELERATE)
+        if slower.any():
+            self.v0[slower, 0] = np.maximum(self.v0[slower, 0] - c["speed_step_kmh"] * KMH,
+                                            self.v_min)
+        commands = active & (actions >= LEFT)   # LEFT or RIGHT
+        lane_change = violation = np.zeros(self.size, dtype=bool)
+        if commands.any():
+            accepted = self._command_lane_changes(commands, np.where(actions == LEFT, 1, -1))
+            lane_change, violation = commands & accepted, commands & ~accepted
+            self.counters["lane_change_decisions"] += lane_change
+            self.counters["violations"] += violation
 
-        self._recycle_traffic()
-        self._find_leaders()
-        if self.steps % self.mobil_every == 0:
-            self._traffic_lane_changes()
-        ahead_before = self.x[1:] > self.x[0]
-        for _ in range(self.substeps):
-            self._physics_substep()
-            self._sync_space()
-            if self._touched:  # pymunk saw the ego touch another vehicle
-                break
-        collided = self._touched
-        self.steps += 1
+        self._recycle_traffic(active)
+        self._find_leaders(None if everyone else np.flatnonzero(active))
+        self._traffic_lane_changes(active & (self.steps % self.mobil_every == 0))
+        ahead_before = self.x[:, 1:] > self.x[:, :1]
+        running = active.copy()     # not yet touched another vehicle in this decision step
+        for substep in range(self.substeps):
+            self._physics_substep(running, everyone)
+            # pymunk needs the poses where a collision may begin and, after the last substep,
+            # for the LIDAR (see `_sync_needed`).
+            self._sync_many(np.flatnonzero(running & self._sync_needed(substep == self.substeps - 1)))
+            if self._touched.any():     # pymunk saw an ego touch another vehicle
+                running &= ~self._touched
+                everyone = False
+                if not running.any():
+                    break
+        collided = active & self._touched
+        self.steps += active
 
-        passed = int(np.count_nonzero(ahead_before & (self.x[1:] <= self.x[0])))
+        passed = np.count_nonzero(ahead_before & (self.x[:, 1:] <= self.x[:, :1]), axis=1)
+        passed = np.where(active, passed, 0)
         self.counters["overtakes"] += passed
-        lane = self._ego_lane()
-        if lane != self.ego_lane:
-            self.counters["lane_changes"] += 1
-            self.ego_lane = lane
-        if collided:
-            self.counters["collision"] = True
-        terms = self._reward_terms(lane_change, violation, passed, collided)
+        lane = self._ego_lanes()
+        changed = active & (lane != self.ego_lane)
+        self.counters["lane_changes"] += changed
+        self.ego_lane = np.where(changed, lane, self.ego_lane)
+        self.counters["collision"] |= collided
+        terms = self._reward_terms(active, lane_change, violation, passed, collided)
         terminated = collided
-        distance = self.x[0] - self.start_x
-        truncated = not terminated and (
-            self.steps >= self.max_steps
-            or (c["episode_distance"] is not None and distance >= c["episode_distance"]))
-        self._needs_reset = terminated or truncated
-        reward = float(sum(terms.values()))
-        return self._observation(), reward, terminated, truncated, self._info(terms)
+        distance = self.x[:, 0] - self.start_x
+        limit = self.steps >= self.max_steps
+        if c["episode_distance"] is not None:
+            limit = limit | (distance >= c["episode_distance"])
+        truncated = active & ~terminated & limit
+        self.done |= terminated | truncated
+        reward = np.zeros(self.size)
+        for key in REWARD_TERMS:    # in this order, as a plain sum of the terms would add them
+            reward = reward + terms[key]
+        rows = np.flatnonzero(active)
+        self._obs[rows] = self._observations(rows)
+        return self._obs.copy(), reward, terminated, truncated, self._info(np.arange(self.size),
+                                                                          terms)
+
+    def _check_actions(self, actions, active):
+        """``actions`` as an int64 array (B,); ValueError naming a bad one of a running episode."""
+        array = np.asarray(actions)
+        if array.shape != (self.size,):
+            raise ValueError(f"actions must hold one action per episode ({self.size}); "
+                             f"got {actions!r}")
+        if array.dtype.kind in "iu" and not np.any(active & ((array < 0) | (array >= 5))):
+            return array.astype(np.int64)
+        for b in np.flatnonzero(active):   # find the culprit, and say what is allowed
+            if _as_action(actions[b], len(ACTION_NAMES)) is None:
+                valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
+                raise ValueError(f"action must be one of the ints {valid}; got {actions[b]!r}")
+        return array.astype(np.int64)
 
     # ------------------------------------------------------------------ ADAS, traffic, physics
-    def _command_lane_change(self, direction):
-        """Start, continue or abort the ego's lane change. False if it is a violation."""
-        changing = self.lane_to[0] != self.lane_from[0]
-        if changing:
-            if np.sign(self.lane_to[0] - self.lane_from[0]) != direction:
-                # Abort: steer back. Swapping the lanes and mirroring the progress keeps the
-                # lateral position where it is; the manoeuvre then runs back to the old lane.
-                self.lane_from[0], self.lane_to[0] = self.lane_to[0], self.lane_from[0]
-                self.progress[0] = 1.0 - self.progress[0]
-            return True
-        target = self.lane_from[0] + direction
-        if not 0 <= target < self.lanes:
-            return False
-        self.lane_to[0] = target
-        self.progress[0] = 0.0
-        return True
+    def _command_lane_changes(self, commands, direction):
+        """Start, continue or abort the lane change of each ego with a command (direction +1
+        left, -1 right). False where the command is a violation (towards a road edge)."""
+        ego_from, ego_to = self.lane_from[:, 0].copy(), self.lane_to[:, 0].copy()
+        changing = ego_to != ego_from
+        # Abort: steer back. Swapping the lanes and mirroring the progress keeps the lateral
+        # position where it is; the manoeuvre then runs back to the old lane.
+        abort = commands & changing & (np.sign(ego_to - ego_from) != direction)
+        self.lane_from[abort, 0], self.lane_to[abort, 0] = ego_to[abort], ego_from[abort]
+        self.progress[abort, 0] = 1.0 - self.progress[abort, 0]
+        target = ego_from + direction
+        start = commands & ~changing & (target >= 0) & (target < self.lanes)
+        self.lane_to[start, 0] = target[start]
+        self.progress[start, 0] = 0.0
+        return changing | start
 
-    def _physics_substep(self):
-        """IDM for every vehicle, then the lateral manoeuvres, then the poses."""
+    def _physics_substep(self, running, everyone):
+        """IDM for every vehicle, then the lateral manoeuvres, then the poses, in the episodes
+        that are `running` (`everyone`: all are); the others are left as they are."""
         dt = self.dt
         acc = idm_acceleration(self.v, self.v0, *self._leader_gaps())
-        self.v = np.maximum(self.v + acc * dt, 0.0)
-        self.x = self.x + self.v * dt
+        v = np.maximum(self.v + acc * dt, 0.0)
+        x = self.x + v * dt
+        keep = None if everyone else ~running[:, None]
+        self.v = v if everyone else np.where(keep, self.v, v)
+        self.x = x if everyone else np.where(keep, self.x, x)
         changing = self.lane_to != self.lane_from
         if changing.any():
             duration = self.config["lane_change_seconds"]
-            self.progress = np.where(changing, np.minimum(self.progress + dt / duration, 1.0), 1.0)
-            done = changing & (self.progress >= 1.0)
-            if done.any():
-                self.lane_from = np.where(done, self.lane_to, self.lane_from)
-                self._find_leaders()
-            p = self.progress
+            progress = np.where(changing, np.minimum(self.progress + dt / duration, 1.0), 1.0)
+            done = changing & (progress >= 1.0) & running[:, None]
+            self.lane_from = np.where(done, self.lane_to, self.lane_from)
             lateral_speed = ((self.lane_to - self.lane_from) * self.lane_width
-                             * 6.0 * p * (1.0 - p) / duration)
-            self.heading = np.arctan2(lateral_speed, np.maximum(self.v, 0.1))
+                             * 6.0 * progress * (1.0 - progress) / duration)
+            heading = np.arctan2(lateral_speed, np.maximum(v, 0.1))
+            self.progress = progress if everyone else np.where(keep, self.progress, progress)
+            self.heading = heading if everyone else np.where(keep, self.heading, heading)
+            if done.any():
+                self._find_leaders(np.flatnonzero(done.any(axis=1)))
         elif self.heading.any():
-            self.heading = np.zeros_like(self.x)
-        self.y = self._lateral_position()
-        self.time += dt
+            # No lane change anywhere: every progress is 1 and every heading 0.
+            self.heading = np.zeros_like(self.x) if everyone else np.where(keep, self.heading, 0.0)
+        y = self._lateral_position()
+        self.y = y if everyone else np.where(keep, self.y, y)
+        self.time = self.time + dt if everyone else np.where(running, self.time + dt, self.time)
 
     def _lateral_position(self):
         w = self.lane_width
@@ -473,27 +572,43 @@ class Highway:
         also the lane it is moving to (bit k set = lane k)."""
         return (1 << self.lane_from) | (1 << self.lane_to)
 
-    def _find_leaders(self):
-        """Find each vehicle's leader: the nearest vehicle ahead occupying one of its lanes.
+    def _find_leaders(self, rows=None):
+        """Find each vehicle's leader in episodes `rows` (None: all): the nearest vehicle ahead
+        occupying one of its lanes.
 
         O(n²) in numpy, n ≈ 30: cheaper than sorting per lane in Python. Called at the start
         of each decision step and whenever a lane change starts or completes. In between the
         leaders cannot change: occupancy only changes then, and IDM keeps every vehicle
         behind its leader in a lane they share.
         """
-        occ = self._occupancy()
-        dx = self.x[None, :] - self.x[:, None]  # dx[i, j] = x_j − x_i
-        dx[((occ[None, :] & occ[:, None]) == 0) | (dx <= 0.0)] = np.inf
-        self._lead = np.argmin(dx, axis=1)
-        self._has_lead = np.isfinite(dx[self._index, self._lead])
+        if rows is not None and len(rows) == 0:
+            return
+        everyone = rows is None or len(rows) == self.size
+        occ = self._occupancy() if everyone else self._occupancy()[rows]
+        x = self.x if everyone else self.x[rows]
+        dx = x[:, None, :] - x[:, :, None]  # dx[b, i, j] = x_j − x_i
+        dx[((occ[:, None, :] & occ[:, :, None]) == 0) | (dx <= 0.0)] = np.inf
+        lead, has_lead = np.argmin(dx, axis=2), np.isfinite(dx.min(axis=2))
+        if everyone:
+            self._lead, self._has_lead = lead, has_lead
+        else:
+            self._lead[rows], self._has_lead[rows] = lead, has_lead
 
-    def _leader_gaps(self):
-        """Bumper gap to (inf if none) and speed of each vehicle's leader."""
-        gap = np.where(self._has_lead, self.x[self._lead] - self.x - CAR_LENGTH, np.inf)
-        return gap, self.v[self._lead]
+    def _leader_gaps(self, rows=None):
+        """Bumper gap to (inf if none) and speed of each vehicle's leader, in episodes `rows`
+        (None: all)."""
+        if rows is None:
+            x, v, lead, has_lead, b = self.x, self.v, self._lead, self._has_lead, self._episodes
+        else:
+            x, v, lead, has_lead = self.x[rows], self.v[rows], self._lead[rows], self._has_lead[rows]
+            b = np.arange(len(rows))
+        b = b[:, None]
+        gap = np.where(has_lead, x[b, lead] - x - CAR_LENGTH, np.inf)
+        return gap, v[b, lead]
 
-    def _traffic_lane_changes(self):
-        """MOBIL for every other vehicle not already changing lanes (politeness 0).
+    def _traffic_lane_changes(self, due):
+        """MOBIL for every other vehicle not already changing lanes (politeness 0), in the
+        episodes where it is `due`.
 
         A vehicle moves to the side lane that gives the largest gain in its own IDM
         acceleration, if that gain exceeds MOBIL_GAIN and neither it nor its new follower
@@ -501,120 +616,144 @@ class Highway:
         with a vehicle in that lane). Both sides are evaluated at once: row r < n of the
         matrices below is vehicle r looking right, row n + r the same vehicle looking left.
         """
-        n = len(self.x)
         idle = self.lane_to == self.lane_from
-        idle[0] = False  # the ego is the supervisor's
-        if not idle.any():
+        idle[:, 0] = False  # the ego is the supervisor's
+        rows = np.flatnonzero(due & idle.any(axis=1))
+        if len(rows) == 0:
             return
-        acc_now = idm_acceleration(self.v, self.v0, *self._leader_gaps())
-        target = np.concatenate([self.lane_from - 1, self.lane_from + 1])
+        n = self.n_vehicles + 1
+        idle = idle[rows]
+        x, v, v0 = self.x[rows], self.v[rows], self.v0[rows]
+        lane_from, lane_to = self.lane_from[rows], self.lane_to[rows]
+        acc_now = idm_acceleration(v, v0, *self._leader_gaps(rows))
+        target = np.concatenate([lane_from - 1, lane_from + 1], axis=1)
         me = np.concatenate([self._index, self._index])
         ok = np.tile(idle, 2) & (target >= 0) & (target < self.lanes)
-        in_target = ((self._occupancy()[None, :] >> np.maximum(target, 0)[:, None]) & 1) == 1
-        dx = self.x[None, :] - self.x[me][:, None]  # dx[r, j] = x_j − x_(vehicle of row r)
+        occ = (1 << lane_from) | (1 << lane_to)
+        in_target = ((occ[:, None, :] >> np.maximum(target, 0)[:, :, None]) & 1) == 1
+        dx = x[:, None, :] - x[:, me][:, :, None]  # dx[b, r, j] = x_j − x_(vehicle of row r)
         ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
         behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
-        rows = np.arange(2 * n)
-        lead = np.argmin(ahead, axis=1)
-        follower = np.argmin(behind, axis=1)
-        v, v0 = self.v[me], self.v0[me]
-        acc_new = idm_acceleration(v, v0, ahead[rows, lead] - CAR_LENGTH, self.v[lead])
-        acc_follower = idm_acceleration(self.v[follower], self.v0[follower],
-                                        behind[rows, follower] - CAR_LENGTH, v)
+        lead = np.argmin(ahead, axis=2)
+        follower = np.argmin(behind, axis=2)
+        v_me, v0_me = v[:, me], v0[:, me]
+        b, r = np.arange(len(rows))[:, None], np.arange(2 * n)
+        acc_new = idm_acceleration(v_me, v0_me, ahead[b, r, lead] - CAR_LENGTH, v[b, lead])
+        behind_gap = behind[b, r, follower]
+        acc_follower = idm_acceleration(v[b, follower], v0[b, follower],
+                                        behind_gap - CAR_LENGTH, v_me)
         safe = (acc_new >= -MOBIL_SAFE_BRAKE) & (
-            np.isinf(behind[rows, follower]) | (acc_follower >= -MOBIL_SAFE_BRAKE))
-        gain = np.where(ok & safe, acc_new - np.tile(acc_now, 2), -np.inf).reshape(2, n)
-        side = np.argmax(gain, axis=0)  # 0 right, 1 left; ties go right (keep-right habit)
-        start = gain[side, self._index] > MOBIL_GAIN
-        if start.any():
-            self.lane_to = np.where(start, self.lane_from + 2 * side - 1, self.lane_to)
-            self.progress = np.where(start, 0.0, self.progress)
-            self._find_leaders()
+            np.isinf(behind_gap) | (acc_follower >= -MOBIL_SAFE_BRAKE))
+        gain = np.where(ok & safe, acc_new - np.tile(acc_now, 2), -np.inf).reshape(-1, 2, n)
+        side = np.argmax(gain, axis=1)  # 0 right, 1 left; ties go right (keep-right habit)
+        start = gain[b, side, self._index] > MOBIL_GAIN
+        self.lane_to[rows] = np.where(start, lane_from + 2 * side - 1, lane_to)
+        self.progress[rows] = np.where(start, 0.0, self.progress[rows])
+        self._find_leaders(rows[start.any(axis=1)])
 
-    def _recycle_traffic(self):
+    def _recycle_traffic(self, active):
         """Move vehicles that left the traffic window to its other end, where there is room."""
         c = self.config
-        rel = self.x[1:] - self.x[0]
-        far = np.flatnonzero((rel < -c["traffic_behind"]) | (rel > c["traffic_ahead"])) + 1
-        rng = self.np_random
+        rel = self.x[:, 1:] - self.x[:, :1]
+        far = active[:, None] & ((rel < -c["traffic_behind"]) | (rel > c["traffic_ahead"]))
         lo, hi = c["traffic_kmh"]
-        for i in far:
-            if self.x[i] < self.x[0]:
-                x_new = self.x[0] + c["traffic_ahead"] - rng.uniform(0.0, 40.0)
-            else:
-                x_new = self.x[0] - c["traffic_behind"] + rng.uniform(0.0, 40.0)
-            for lane in rng.permutation(self.lanes):
-                in_lane = (self.lane_from == lane) | (self.lane_to == lane)
-                in_lane[i] = False
-                if np.all(np.abs(self.x[in_lane] - x_new) >= RESPAWN_GAP):
-                    self.x[i] = x_new
-                    self.lane_from[i] = self.lane_to[i] = lane
-                    self.progress[i] = 1.0
-                    self.v0[i] = rng.uniform(lo, hi) * KMH
-                    self.v[i] = self.v0[i]
-                    break
-            # No free lane: the vehicle stays where it is and is tried again next step.
-        if len(far):
-            self.y = self._lateral_position()
+        for b in np.flatnonzero(far.any(axis=1)):
+            rng = self.np_random[b]
+            x, lane_from, lane_to = self.x[b], self.lane_from[b], self.lane_to[b]
+            for i in np.flatnonzero(far[b]) + 1:
+                if x[i] < x[0]:
+                    x_new = x[0] + c["traffic_ahead"] - rng.uniform(0.0, 40.0)
+                else:
+                    x_new = x[0] - c["traffic_behind"] + rng.uniform(0.0, 40.0)
+                for lane in rng.permutation(self.lanes):
+                    in_lane = (lane_from == lane) | (lane_to == lane)
+                    in_lane[i] = False
+                    if np.all(np.abs(x[in_lane] - x_new) >= RESPAWN_GAP):
+                        x[i] = x_new
+                        lane_from[i] = lane_to[i] = lane
+                        self.progress[b, i] = 1.0
+                        self.v0[b, i] = rng.uniform(lo, hi) * KMH
+                        self.v[b, i] = self.v0[b, i]
+                        break
+                # No free lane: the vehicle stays where it is and is tried again next step.
+            self.y[b] = self._lateral_position()[b]
 
     # ------------------------------------------------------------------ the observation
-    def _ego_lane(self):
-        """The lane that holds the ego's centre."""
-        return min(max(int(self.y[0] // self.lane_width), 0), self.lanes - 1)
+    def _ego_lanes(self):
+        """The lane that holds each ego's centre, (B,)."""
+        lanes = (self.y[:, 0] // self.lane_width).astype(np.int64)
+        return np.minimum(np.maximum(lanes, 0), self.lanes - 1)
 
-    def _observation(self):
-        ranges = self.lidar.scan(self.space, (self.x[0], self.y[0]), self.heading[0],
-                                 exclude=CAT_EGO)
-        lane = self._ego_lane()
+    def _observations(self, rows):
+        """The observations (len(rows), n_obs) float32 of episodes `rows` (see the module
+        docstring): a LIDAR scan in each episode's own space, then the six extras."""
+        obs = np.empty((len(rows),) + self.observation_space.shape, dtype=np.float32)
         r = self.lidar.max_range
-        occ = self._occupancy()[1:]
-        dx = self.x[1:] - self.x[0]
+        ranges = self.lidar.scan_many([self.spaces[b] for b in rows],
+                                      np.stack([self.x[rows, 0], self.y[rows, 0]], axis=1),
+                                      self.heading[rows, 0], exclude=CAT_EGO)
+        obs[:, :-6] = ranges / r
+        everyone = len(rows) == self.size
+        x, y, v = (self.x, self.y, self.v) if everyone else (self.x[rows], self.y[rows], self.v[rows])
+        lane_from, lane_to = ((self.lane_from, self.lane_to) if everyone
+                              else (self.lane_from[rows], self.lane_to[rows]))
+        lane = np.minimum(np.maximum((y[:, 0] // self.lane_width).astype(np.int64), 0),
+                          self.lanes - 1)          # the lane that holds the ego's centre
+        occ = ((1 << lane_from) | (1 << lane_to))[:, 1:]
+        dx = x[:, 1:] - x[:, :1]
         # The vehicle ahead in the ego's lane: bumper gap and speed.
-        ahead = np.where(((occ >> lane) & 1 == 1) & (dx > 0.0), dx, np.inf)
-        j = int(np.argmin(ahead)) if len(ahead) else 0
-        gap = float(ahead[j]) - CAR_LENGTH if len(ahead) else math.inf
-        front = 1.0 if gap < IDM_MIN_GAP + IDM_TIME_GAP * self.v[0] else 0.0
-        if gap < r:
-            forward_distance, forward_speed = max(gap, 0.0) / r, min(self.v[1 + j] / self.v_max, 1.0)
+        ahead = np.where(((occ >> lane[:, None]) & 1 == 1) & (dx > 0.0), dx, np.inf)
+        if self.n_vehicles:
+            j = np.argmin(ahead, axis=1)
+            gap = ahead.min(axis=1) - CAR_LENGTH
+            v_ahead = v[np.arange(len(rows)), 1 + j]
         else:
-            forward_distance, forward_speed = 1.0, 1.0
+            gap, v_ahead = np.full(len(rows), np.inf), np.zeros(len(rows))
+        seen = gap < r
         # Side warnings: no lane there, or a vehicle in that lane inside the zone a lane
         # change of about two seconds needs: a car length plus 3 m either side of the ego,
         # stretched by 2 s of any closing speed (a faster car behind, a slower car ahead).
-        dv = self.v[1:] - self.v[0]
+        dv = v[:, 1:] - v[:, :1]
         near = ((dx > -(CAR_LENGTH + 3.0 + 2.0 * np.maximum(dv, 0.0)))
                 & (dx < CAR_LENGTH + 3.0 + 2.0 * np.maximum(-dv, 0.0)))
-        near_lanes = int(np.bitwise_or.reduce(occ[near])) if near.any() else 0
-        left = 1.0 if lane + 1 >= self.lanes or (near_lanes >> (lane + 1)) & 1 else 0.0
-        right = 1.0 if lane == 0 or (near_lanes >> (lane - 1)) & 1 else 0.0
-        obs = np.empty(self.observation_space.shape, dtype=np.float32)
-        obs[:-6] = ranges / r
-        obs[-6:] = (left, right, front, forward_distance, forward_speed,
-                    min(self.v[0] / self.v_max, 1.0))
+        near_lanes = np.bitwise_or.reduce(np.where(near, occ, 0), axis=1)
+        left = (lane + 1 >= self.lanes) | (((near_lanes >> (lane + 1)) & 1) == 1)
+        right = (lane == 0) | (((near_lanes >> np.maximum(lane - 1, 0)) & 1) == 1)
+        obs[:, -6:] = np.stack([
+            left, right, gap < IDM_MIN_GAP + IDM_TIME_GAP * v[:, 0],          # the warnings
+            np.where(seen, np.maximum(gap, 0.0) / r, 1.0),                   # forward distance
+            np.where(seen, np.minimum(v_ahead / self.v_max, 1.0), 1.0),       # forward speed
+            np.minimum(v[:, 0] / self.v_max, 1.0)], axis=1)                  # own speed
         return obs
 
     # ------------------------------------------------------------------ the reward and the info
-    def _reward_terms(self, lane_change, violation, passed, collided):
-        """The paper's reward terms for one decision step (see the module docstring)."""
-        terms = dict.fromkeys(REWARD_TERMS, 0.0)
-        terms["reward_longitudinal"] = float(np.clip(
-            (self.v[0] - self.v_min) / (self.v_max - self.v_min), 0.0, 1.0))
-        if lane_change:
-            terms["reward_lane_change"] = -0.5
-        if violation:
-            terms["reward_violation"] = -0.1
-        terms["reward_overtake"] = 0.5 * passed
-        if collided:
-            terms["reward_collision"] = -10.0
-        return terms
+    def _reward_terms(self, active, lane_change, violation, passed, collided):
+        """The paper's reward terms for one decision step (see the module docstring), as
+        (B,) arrays, 0 in the episodes that were not running."""
+        longitudinal = np.clip((self.v[:, 0] - self.v_min) / (self.v_max - self.v_min), 0.0, 1.0)
+        return {"reward_longitudinal": np.where(active, longitudinal, 0.0),
+                "reward_lane_change": np.where(lane_change, -0.5, 0.0),
+                "reward_overtake": 0.5 * passed,
+                "reward_violation": np.where(violation, -0.1, 0.0),
+                "reward_collision": np.where(collided, -10.0, 0.0)}
 
-    def _info(self, terms):
-        info = dict(terms)
-        info.update(self.counters)
-        info.update(speed=float(self.v[0] / KMH), set_speed=float(self.v0[0] / KMH),
-                    lane=self._ego_lane(), distance=float(self.x[0] - self.start_x),
-                    time=self.time)
+    def _zero_terms(self):
+        return {key: np.zeros(self.size) for key in REWARD_TERMS}
+
+    def _info(self, rows, terms):
+        """The info of episodes `rows`: a dict of arrays, the reward terms, the counters since
+        the reset, speed and set-speed (km/h), lane, distance (m) and time (s)."""
+        info = {key: value[rows] for key, value in terms.items()}
+        info.update({key: value[rows].copy() for key, value in self.counters.items()})
+        info.update(speed=self.v[rows, 0] / KMH, set_speed=self.v0[rows, 0] / KMH,
+                    lane=self._ego_lanes()[rows], distance=self.x[rows, 0] - self.start_x[rows],
+                    time=self.time[rows].copy())
         return info
+
+    def info_of(self, b, info):
+        """Episode b's entries of a batch info dict, as plain Python numbers (as `Highway`
+        returns them)."""
+        return {key: value[b].item() for key, value in info.items()}
 
     # ------------------------------------------------------------------ validation
     def _validate_config(self):
@@ -667,106 +806,148 @@ class Highway:
                 "minus the ego's clearance)")
 
     # ------------------------------------------------------------------ the pymunk world
-    def _build_space(self):
-        """One pymunk space for the life of the env: guard rails and one box per vehicle.
+    def _build_spaces(self):
+        """One pymunk space an episode, for the life of the batch: guard rails and one box per
+        vehicle.
 
         The other vehicles are kinematic bodies, the ego a dynamic one. numpy holds the true
         state; after every substep the poses are copied into pymunk in one batched call and
         the space is stepped, which refreshes the shapes' bounding boxes for the LIDAR and
         runs the collision detection.
         """
-        self.space = pymunk.Space()
+        self.spaces, self.bodies, self.shapes, self._pose_rows, self._pose_buffers = [], [], [], [], []
+        self._touched = np.zeros(self.size, dtype=bool)  # set by pymunk: the ego touched a car
         road = self.lanes * self.lane_width
         # Rails long enough for the longest episode at top speed, and the traffic beyond it.
         rail_length = (self.config["episode_seconds"] * self.v_max
                        + self.config["traffic_ahead"] + self.lidar.max_range + 1000.0)
         rail_filter = pymunk.ShapeFilter(categories=CAT_RAIL)
-        for y in (0.0, road):
-            rail = pymunk.Segment(self.space.static_body, (-1.0e4, y), (rail_length, y), 0.0)
-            rail.filter = rail_filter
-            self.space.add(rail)
-        self.bodies = []
-        self.shapes = []
-        for i in range(self.n_vehicles + 1):  # index 0 is the ego
-            if i == 0:
-                # The ego is a dynamic body (chipmunk only collides pairs with a dynamic body)
-                # with a sensor shape (collisions are reported, never resolved).
-                body = pymunk.Body(1.0, math.inf)
-            else:
-                body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-            shape = pymunk.Poly.create_box(body, (CAR_LENGTH, CAR_WIDTH))
-            shape.filter = pymunk.ShapeFilter(categories=CAT_EGO if i == 0 else CAT_VEHICLE)
-            shape.collision_type = CAT_EGO if i == 0 else CAT_VEHICLE
-            shape.sensor = i == 0
-            body.position = (0.0, -100.0 - 10.0 * i)  # parked off the road until reset
-            self.space.add(body, shape)
-            self.bodies.append(body)
-            self.shapes.append(shape)
-        self._touched = False  # set by pymunk when the ego's box starts touching a vehicle
-        self.space.on_collision(CAT_EGO, CAT_VEHICLE, begin=self._on_touch)
-        # The batch API writes records in pymunk's own body order: find each vehicle's row.
         fields = pymunk.batch.BodyFields
-        ids = pymunk.batch.Buffer()
-        pymunk.batch.get_space_bodies(self.space, fields.BODY_ID, ids)
-        native = list(memoryview(ids.int_buf()).cast("P"))
-        self._rows = np.array([native.index(b.id) for b in self.bodies])
-        if np.array_equal(self._rows, np.arange(len(self.bodies))):
-            self._rows = slice(0, len(self.bodies))  # same rows, faster to write
-        self._pose_fields = fields.ANGLE | fields.POSITION
-        layout = pymunk.batch.get_body_layout(self._pose_fields)
-        current = pymunk.batch.Buffer()
-        pymunk.batch.get_space_bodies(self.space, self._pose_fields, current)
-        self._pose = np.frombuffer(current.float_buf(), dtype=np.float64).copy()
-        self._pose = self._pose.reshape(len(native), layout.float_stride)
+        pose_fields = fields.ANGLE | fields.POSITION
+        layout = pymunk.batch.get_body_layout(pose_fields)
+        for b in range(self.size):
+            space = pymunk.Space()
+            for y in (0.0, road):
+                rail = pymunk.Segment(space.static_body, (-1.0e4, y), (rail_length, y), 0.0)
+                rail.filter = rail_filter
+                space.add(rail)
+            bodies, shapes = [], []
+            for i in range(self.n_vehicles + 1):  # index 0 is the ego
+                if i == 0:
+                    # The ego is a dynamic body (chipmunk only collides pairs with a dynamic
+                    # body) with a sensor shape (collisions are reported, never resolved).
+                    body = pymunk.Body(1.0, math.inf)
+                else:
+                    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+                shape = pymunk.Poly.create_box(body, (CAR_LENGTH, CAR_WIDTH))
+                shape.filter = pymunk.ShapeFilter(categories=CAT_EGO if i == 0 else CAT_VEHICLE)
+                shape.collision_type = CAT_EGO if i == 0 else CAT_VEHICLE
+                shape.sensor = i == 0
+                body.position = (0.0, -100.0 - 10.0 * i)  # parked off the road until reset
+                space.add(body, shape)
+                bodies.append(body)
+                shapes.append(shape)
+            space.on_collision(CAT_EGO, CAT_VEHICLE, begin=functools.partial(self._on_touch, b))
+            # The batch API writes records in pymunk's own body order: find each vehicle's row.
+            ids = pymunk.batch.Buffer()
+            pymunk.batch.get_space_bodies(space, fields.BODY_ID, ids)
+            native = list(memoryview(ids.int_buf()).cast("P"))
+            rows = np.array([native.index(body.id) for body in bodies])
+            if np.array_equal(rows, np.arange(len(bodies))):
+                rows = slice(0, len(bodies))  # same rows, faster to write
+            current = pymunk.batch.Buffer()
+            pymunk.batch.get_space_bodies(space, pose_fields, current)
+            if b == 0:  # every episode's pose records, in one array (B, bodies, fields)
+                self._pose = np.zeros((self.size, len(native), layout.float_stride))
+            self._pose[b] = np.frombuffer(current.float_buf(), dtype=np.float64).reshape(
+                len(native), layout.float_stride)
+            buffer = pymunk.batch.Buffer()
+            buffer.set_float_buf(self._pose[b])   # pymunk reads episode b's rows from here
+            self.spaces.append(space)
+            self.bodies.append(bodies)
+            self.shapes.append(shapes)
+            self._pose_rows.append(rows)
+            self._pose_buffers.append(buffer)
+        # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
+        # all the episodes are written in three numpy operations.
+        self._same_rows = all(rows == slice(0, self.n_vehicles + 1) for rows in self._pose_rows)
+        self._pose_fields = pose_fields
         self._col_angle = layout[fields.ANGLE][0]
         self._col_x = layout[fields.POSITION][0]
-        self._pose_buffer = pymunk.batch.Buffer()
-        self._pose_buffer.set_float_buf(self._pose)
 
-    def _sync_space(self):
-        """Copy the numpy poses into pymunk, then step it.
+    def _sync(self, b):
+        """Copy episode b's numpy poses into its pymunk space, then step it (see `_sync_many`)."""
+        self._sync_many([b])
 
-        Every body has zero velocity, so the step moves nothing. It refreshes each shape's
+    def _sync_many(self, episodes):
+        """Copy the numpy poses of `episodes` into their pymunk spaces, then step each.
+
+        Every body has zero velocity, so a step moves nothing. It refreshes each shape's
         cached bounding box (the LIDAR queries use them) and runs pymunk's collision
         detection, which calls `_on_touch` if the ego now touches another vehicle.
         """
-        rows = self._rows  # a slice when pymunk's order is ours (it is, in pymunk 7.4)
-        self._pose[rows, self._col_x] = self.x
-        self._pose[rows, self._col_x + 1] = self.y
-        self._pose[rows, self._col_angle] = self.heading
-        pymunk.batch.set_space_bodies(self.space, self._pose_fields, self._pose_buffer)
-        self.space.step(self.dt)
+        if self._same_rows:   # the vehicles are the first rows (the rails' static body follows)
+            n = self.n_vehicles + 1
+            self._pose[:, :n, self._col_x] = self.x
+            self._pose[:, :n, self._col_x + 1] = self.y
+            self._pose[:, :n, self._col_angle] = self.heading
+        for b in episodes:
+            if not self._same_rows:
+                rows = self._pose_rows[b]
+                self._pose[b, rows, self._col_x] = self.x[b]
+                self._pose[b, rows, self._col_x + 1] = self.y[b]
+                self._pose[b, rows, self._col_angle] = self.heading[b]
+            pymunk.batch.set_space_bodies(self.spaces[b], self._pose_fields,
+                                          self._pose_buffers[b])
+            self.spaces[b].step(self.dt)
 
-    def _on_touch(self, arbiter, space, data):
-        self._touched = True
+    def _sync_needed(self, last_substep):
+        """(B,) bool: the episodes whose pymunk space must get this substep's poses.
+
+        After a decision step's last substep, every one (the LIDAR reads the space). Before it,
+        only those where the ego's box may touch another: any vehicle whose centre is within
+        CONTACT_RADIUS of the ego's. Skipping the others changes nothing: pymunk can report a
+        contact only between boxes that overlap, and the next synced substep sees every box
+        where it is.
+        """
+        if last_substep:
+            return np.ones(self.size, dtype=bool)
+        dx = self.x[:, 1:] - self.x[:, :1]
+        dy = self.y[:, 1:] - self.y[:, :1]
+        return np.any(dx * dx + dy * dy < CONTACT_RADIUS ** 2, axis=1)
+
+    def _on_touch(self, b, arbiter, space, data):
+        self._touched[b] = True
 
     # ------------------------------------------------------------------ rendering
-    def render(self):
-        """A top-down text picture: lanes as rows (leftmost on top), 2 m a character.
+    def render(self, b=0):
+        """A top-down text picture of episode b: lanes as rows (leftmost on top), 2 m a
+        character.
 
         ``E`` is the ego, ``#`` other vehicles, ``=`` the guard rails; the view spans 40 m
         behind to 100 m ahead of the ego.
         """
         if self.render_mode != "ansi":
             return None
-        if self._needs_reset and not hasattr(self, "x"):
+        if not self._ever_reset[b]:
             raise RuntimeError("call reset() before render()")
         metres_per_char, behind, ahead = 2.0, 40.0, 100.0
         width = int((behind + ahead) / metres_per_char)
         rows = [[" "] * width for _ in range(self.lanes)]
-        for i in range(len(self.x) - 1, -1, -1):  # the ego last, on top
-            rel = self.x[i] - self.x[0]
+        x, y = self.x[b], self.y[b]
+        for i in range(len(x) - 1, -1, -1):  # the ego last, on top
+            rel = x[i] - x[0]
             if not -behind <= rel < ahead:
                 continue
-            lane = int(np.clip(self.y[i] // self.lane_width, 0, self.lanes - 1))
+            lane = int(np.clip(y[i] // self.lane_width, 0, self.lanes - 1))
             col0 = int((rel - CAR_LENGTH / 2 + behind) / metres_per_char)
             for col in range(max(col0, 0), min(col0 + 3, width)):
                 rows[self.lanes - 1 - lane][col] = "E" if i == 0 else "#"
         rail = "=" * (width + 2)
         lines = [rail] + ["|" + "".join(r) + "|" for r in rows] + [rail]
-        c = self.counters
-        lines.append(f"t {self.time:5.1f} s  speed {self.v[0] / KMH:5.1f} km/h "
-                     f"(set {self.v0[0] / KMH:5.1f})  lane {self._ego_lane()}  "
+        c = {key: value[b] for key, value in self.counters.items()}
+        lines.append(f"t {self.time[b]:5.1f} s  speed {self.v[b, 0] / KMH:5.1f} km/h "
+                     f"(set {self.v0[b, 0] / KMH:5.1f})  lane {self._ego_lanes()[b]}  "
                      f"lane changes {c['lane_changes']}  overtakes {c['overtakes']}  "
                      f"violations {c['violations']}" + ("  COLLISION" if c["collision"] else ""))
         return "\n".join(lines)
@@ -775,9 +956,92 @@ class Highway:
         pass
 
     def __reduce__(self):
-        # Pickling keeps the configuration, not the episode: the copy must be reset first.
+        # Pickling keeps the configuration, not the episodes: the copy must be reset first.
         # (pymunk spaces are not copied bit-exactly; rebuilding keeps runs deterministic.)
+        return (_make_batch, (self.size, self.render_mode, self.config))
+
+
+def _row(name):
+    """A property of `Highway` that is row 0 of the batch's array `name` (a view: writing to
+    it writes to the batch)."""
+    return property(lambda self: getattr(self.batch, name)[0],
+                    doc=f"Episode 0's {name} (one value per vehicle, the ego first).")
+
+
+class Highway:
+    """The highway environment, gymnasium-style: one episode, a `HighwayBatch` of one.
+
+    Every keyword of ``DEFAULTS`` can be given: ``Highway(lanes=4, vehicles=50, ...)``.
+    ``render_mode`` is None or ``"ansi"`` (``render()`` then returns a text picture).
+    ``batch(size)`` makes a `HighwayBatch` of the same configuration, for stepping many
+    episodes at once.
+    """
+
+    metadata = HighwayBatch.metadata
+    x, y, v, v0 = _row("x"), _row("y"), _row("v"), _row("v0")
+    heading, progress = _row("heading"), _row("progress")
+    lane_from, lane_to = _row("lane_from"), _row("lane_to")
+
+    def __init__(self, render_mode=None, **config):
+        self.batch = batch = HighwayBatch(1, render_mode=render_mode, **config)
+        self.render_mode, self.config = batch.render_mode, batch.config
+        self.lanes, self.n_vehicles, self.lane_width = batch.lanes, batch.n_vehicles, batch.lane_width
+        self.substeps, self.dt, self.max_steps = batch.substeps, batch.dt, batch.max_steps
+        self.v_min, self.v_max, self.lidar = batch.v_min, batch.v_max, batch.lidar
+        self.action_space, self.observation_space = batch.action_space, batch.observation_space
+        self.space, self.bodies, self.shapes = batch.spaces[0], batch.bodies[0], batch.shapes[0]
+
+    @property
+    def np_random(self):
+        """The episode's random generator (re-made by ``reset(seed=...)``)."""
+        return self.batch.np_random[0]
+
+    def batch_of(self, size):
+        """A `HighwayBatch` of ``size`` episodes with this env's configuration."""
+        return HighwayBatch(size, render_mode=self.render_mode, **self.config)
+
+    def reset(self, *, seed=None, options=None):
+        """Start an episode. Returns ``(observation, info)``; see `HighwayBatch.reset_episode`
+        for ``seed`` and ``options``."""
+        obs, info = self.batch.reset_episode(0, seed=seed, options=options)
+        return obs, self.batch.info_of(0, info)
+
+    def step(self, action):
+        """Advance one decision step. Returns ``(obs, reward, terminated, truncated, info)``."""
+        if self.batch.done[0]:
+            raise RuntimeError("call reset() before step(), and again after an episode ends "
+                               "(terminated or truncated)")
+        if _as_action(action, len(ACTION_NAMES)) is None:
+            valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
+            raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
+        obs, reward, terminated, truncated, info = self.batch.step(
+            np.array([_as_action(action, len(ACTION_NAMES))]))
+        return (obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]),
+                self.batch.info_of(0, info))
+
+    def render(self):
+        """A top-down text picture (see `HighwayBatch.render`), or None without render_mode."""
+        return self.batch.render(0)
+
+    def close(self):
+        pass
+
+    def _sync_space(self):
+        self.batch._sync(0)
+
+    def _observation(self):
+        return self.batch._observations(np.array([0]))[0]
+
+    def _ego_lane(self):
+        return int(self.batch._ego_lanes()[0])
+
+    def __reduce__(self):
+        # Pickling keeps the configuration, not the episode: the copy must be reset first.
         return (_make_highway, (self.render_mode, self.config))
+
+
+def _make_batch(size, render_mode, config):
+    return HighwayBatch(size, render_mode=render_mode, **config)
 
 
 def _make_highway(render_mode, config):

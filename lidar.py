@@ -82,15 +82,26 @@ class Lidar:
         """
         for body in moved:
             space.reindex_shapes_for_body(body)
+        return self.scan_many([space], [position], [heading], exclude)[0]
+
+    def scan_many(self, spaces, positions, headings, exclude=0):
+        """One `scan` in each of many spaces: from ``positions[b]`` facing ``headings[b]`` in
+        ``spaces[b]``; array (len(spaces), n_rays). The readings are those of `scan`, with the
+        numpy work done once for all the scans (a batch of highway episodes uses this)."""
         ray_filter = self._filter(exclude)
-        start = (float(position[0]), float(position[1]))
-        query, space_ptr, hit = lib.cpSpaceSegmentQueryFirst, space._space, self._hit
-        out = np.empty(self.n_rays)
+        starts = [(float(x), float(y)) for x, y in positions]
+        rotations = [[[math.cos(h), math.sin(h)], [-math.sin(h), math.cos(h)]] for h in headings]
+        # The heading-0 fan rotated into every heading (as `ray_ends` does it, one at a time).
+        ends = np.matmul(self._fan, np.array(rotations)) + np.array(starts)[:, None, :]
+        query, hit, radius = lib.cpSpaceSegmentQueryFirst, self._hit, self.radius
+        out = []
         # One segment query a ray: chipmunk returns the first shape hit (NULL for none) and
         # fills `hit.alpha`, the fraction of the segment travelled before hitting it.
-        for k, end in enumerate(self.ray_ends(start, heading).tolist()):
-            out[k] = hit.alpha if query(space_ptr, start, end, self.radius, ray_filter, hit) else 1.0
-        return out * self.max_range
+        for space, start, fan in zip(spaces, starts, ends.tolist()):
+            space_ptr = space._space
+            out.append([hit.alpha if query(space_ptr, start, end, radius, ray_filter, hit)
+                        else 1.0 for end in fan])
+        return np.array(out, dtype=np.float64).reshape(len(starts), self.n_rays) * self.max_range
 
     def scan_reference(self, space, position, heading, exclude=0, moved=()):
         """The same scan through pymunk's public ``Space.segment_query_first`` (slower)."""
