@@ -31,40 +31,58 @@ import numpy as np
 # Algorithm 1: the loop first, then its pieces in the order it uses them
 # =============================================================================================
 
-def initialize(n_actions, n_features, *, seed, disc_l2=0.0):
+@dataclasses.dataclass(frozen=True)
+class Hyperparameters:
+    """Algorithm 1's inputs and the choices the paper leaves open (`train` documents each)."""
+    n_directions: int             # N, directions sampled an iteration (2N rollouts)
+    top_k: int                    # K, directions used in the update of theta
+    step_size: float              # alpha
+    noise: float                  # nu, the scale of the perturbations theta +- nu delta_i
+    disc_steps: int               # gradient steps on D_phi an iteration
+    disc_lr: float                # their step size
+    disc_l2: float                # L2 weight on D's weights
+    disc_loss: str                # "ls", the paper's least squares; "ce", GAIL's cross-entropy
+    rollout_reward: str           # a rollout's reward: "sum" over its steps, or the "mean"
+    seed: int                     # the seed every random draw derives from
+    max_steps: "int | None"       # cap on a training rollout's length (None: the env's)
+
+
+def initialize(n_actions, n_features, hp):
     """"Initialize: theta_0 = 0 in R^{p x n}, mu_0 = 0 in R^n, Sigma_0 = I_n"; and phi_0 = 0
     (D = 1/2 everywhere), and the run's one random generator."""
     theta = np.zeros((n_actions, n_features))
     stat = RunningStat(n_features)          # empty: mu_0 = 0, Sigma_0 = I (see mu_sigma)
-    disc = Discriminator(n_actions, n_features, l2=disc_l2)
-    return theta, stat, disc, np.random.default_rng(seed)
+    disc = Discriminator(n_actions, n_features, l2=hp.disc_l2, loss=hp.disc_loss)
+    return theta, stat, disc, np.random.default_rng(hp.seed)
 
 
-def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, *, iters,
-                n_directions, top_k, step_size, noise, disc_steps, disc_lr, after_iteration):
+def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, *, iters,
+                after_iteration, oracle=None):
     """Algorithm 1 from iteration t up to iters; returns (theta, stat, disc), updated.
 
-    Input: alpha = step_size, N = n_directions, K = top_k, nu = noise; the expert's pairs
-    demo_obs (T, n), demo_actions (T,). Plumbing from `train`, which changes no number:
-    collect(thetas, mu, sigma, env_seeds) runs one rollout of LinearPolicy(theta, mu, sigma)
-    per theta and returns the Rollouts in order; after_iteration records the iteration.
+    Input: the Hyperparameters hp, among them alpha = hp.step_size, N = hp.n_directions,
+    K = hp.top_k and nu = hp.noise; the expert's pairs demo_obs (T, n), demo_actions (T,).
+    Plumbing from `train`, which changes no number: collect(thetas, mu, sigma, env_seeds) runs
+    one rollout of LinearPolicy(theta, mu, sigma) per theta and returns the Rollouts in order;
+    after_iteration records the iteration. `oracle`, a diagnostic that is not imitation, maps
+    states (m, n) to the expert's actions (m,) and replaces D's reward (see `train`).
     """
     while t < iters:   # "repeat ... until Max Iteration"
         mu, sigma = mu_sigma(stat)   # mu_t, Sigma_t, frozen for the whole iteration
 
         # "Sample delta_t = {delta_1, delta_2, ..., delta_N; delta_i in R^{p x n}} with i.i.d."
-        deltas = rng.standard_normal((n_directions,) + theta.shape)
+        deltas = rng.standard_normal((hp.n_directions,) + theta.shape)
         # Departure from the paper: the rollouts of +delta_i and -delta_i share one env seed
         # (common random numbers), so r+ - r- measures the direction, not the luck of two
         # different episodes. ARS gives every rollout its own episode.
-        env_seeds = rng.integers(0, 2**31 - 1, size=n_directions)
+        env_seeds = rng.integers(0, 2**31 - 1, size=hp.n_directions)
 
         # "Collect 2N rollouts and their corresponding rewards using the 2N policies
         #  pi_{t,+-delta_i}(s) = (theta_t +- nu delta_i) diag(Sigma_t)^-1/2 (s - mu_t)",
         #  in the order +delta_1, -delta_1, +delta_2, ...
         thetas, seeds = [], []
-        for i in range(n_directions):
-            thetas += [theta + noise * deltas[i], theta - noise * deltas[i]]
+        for i in range(hp.n_directions):
+            thetas += [theta + hp.noise * deltas[i], theta - hp.noise * deltas[i]]
             seeds += [int(env_seeds[i]), int(env_seeds[i])]
         rollouts = collect(thetas, mu, sigma, seeds)   # PLUMBING: here, or in worker processes
         policy_obs = np.concatenate([r.observations for r in rollouts])
@@ -75,22 +93,27 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, *, i
         expert_hat = normalize(demo_obs, mu, sigma)
         policy_hat = normalize(policy_obs, mu, sigma)
         disc_loss = disc.update(expert_hat, demo_actions, policy_hat, policy_actions,
-                                steps=disc_steps, lr=disc_lr)
+                                steps=hp.disc_steps, lr=hp.disc_lr)
 
         # "r(pi_{t,(i),+-}) = E_{(s,a) ~ pi_{t,+-delta_i}}[-log(1 - D_phi_t(s, a))]", the
         #  just-updated D.
-        # Departure from the paper: a rollout's reward is the sum over its steps, not the mean.
-        # The mean pays nothing for crashing early: a short episode with a few expert-like
-        # steps would score as well as a full one. (Every step's reward is > 0, so the sum
-        # also pays for staying in the episode, as an expert that does not crash does.)
-        step_rewards = disc.reward(policy_hat, policy_actions)
+        if oracle is None:
+            step_rewards = disc.reward(policy_hat, policy_actions)
+        else:   # DIAGNOSTIC, not imitation: 1 where the expert would have acted alike, else 0
+            step_rewards = (oracle(policy_obs) == policy_actions).astype(np.float64)
+        # Departure from the paper: a rollout's reward is the sum over its steps, not the mean
+        # (hp.rollout_reward "sum"; "mean" is the paper's E). The mean pays nothing for crashing
+        # early: a short episode with a few expert-like steps would score as well as a full
+        # one. (Every step's reward is > 0, so the sum also pays for staying in the episode, as
+        # an expert that does not crash does.)
         ends = np.cumsum([r.length for r in rollouts])[:-1]
-        returns = np.array([chunk.sum() for chunk in np.split(step_rewards, ends)])
+        chunks = np.split(step_rewards, ends)
+        returns = np.array([c.sum() if hp.rollout_reward == "sum" else c.mean() for c in chunks])
         r_plus, r_minus = returns[0::2], returns[1::2]
 
         # "Update the policy parameter theta_t: theta_{t+1} = theta_t + alpha / (N sigma_R)
         #  sum_{i=1}^{K} [r(pi_{t,+delta_i}(s)) - r(pi_{t,-delta_i}(s))] delta_(i)"
-        theta = ars_update(theta, deltas, r_plus, r_minus, step_size=step_size, top_k=top_k)
+        theta = ars_update(theta, deltas, r_plus, r_minus, step_size=hp.step_size, top_k=hp.top_k)
 
         # "Set mu_{t+1}, Sigma_{t+1} to be the mean and covariance of the states encountered
         #  from the start of training": the iteration's training states join the statistic
@@ -226,9 +249,11 @@ class LinearPolicy:
         return int(np.argmax(self._weights @ state - self._offset))
 
     def act_batch(self, states):
-        """The actions for a batch of states (m, n): int64 array (m,)."""
+        """The actions for a batch of states (m, n): int64 array (m,), each exactly `act`'s
+        (numpy's stacked matmul makes one matrix-vector product per state, as `act` does)."""
         states = _check_array("states", states, (None, self.n_features))
-        return np.argmax(states @ self._weights.T - self._offset, axis=1).astype(np.int64)
+        scores = np.matmul(self._weights, states[:, :, None])[:, :, 0] - self._offset
+        return np.argmax(scores, axis=1).astype(np.int64)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -285,18 +310,38 @@ def _sigmoid(z):
     return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
 
 
-def least_squares_loss(d_exp, d_pol):
+def least_squares_loss(z_exp, z_pol):
     """L_LS = 1/2 mean_expert[(D - b)^2] + 1/2 mean_policy[(D - a)^2], the paper's targets b = 1
     (expert) and a = 0 (policy), and its derivative in each pair's logit z, D = sigmoid(z).
 
-    d_exp (m_e,), d_pol (m_p,): D on the expert's and on the policy's pairs. Returns
+    z_exp (m_e,), z_pol (m_p,): the logits of the expert's and of the policy's pairs. Returns
     (L, dL/dz of the expert's pairs (m_e,), dL/dz of the policy's pairs (m_p,)).
     """
+    d_exp, d_pol = _sigmoid(z_exp), _sigmoid(z_pol)
     loss = 0.5 * np.mean((d_exp - 1.0) ** 2) + 0.5 * np.mean(d_pol ** 2)
     # Chain rule: dL/dD times dD/dz = D (1 - D), per pair, with the 1/m of the means.
     g_exp = (d_exp - 1.0) * d_exp * (1.0 - d_exp) / d_exp.shape[0]
     g_pol = d_pol * d_pol * (1.0 - d_pol) / d_pol.shape[0]
     return loss, g_exp, g_pol
+
+
+def cross_entropy_loss(z_exp, z_pol):
+    """GAIL's loss, L_CE = -mean_expert[log D] - mean_policy[log(1 - D)], and its derivative in
+    each pair's logit (the same arguments and results as `least_squares_loss`).
+
+    An alternative to the paper's least squares, for comparison (`train(disc_loss="ce")`).
+    -log D = softplus(-z) and -log(1 - D) = softplus(z), computed without overflow.
+    """
+    def softplus(z):
+        return np.log1p(np.exp(-np.abs(z))) + np.maximum(z, 0.0)
+
+    loss = np.mean(softplus(-z_exp)) + np.mean(softplus(z_pol))
+    g_exp = (_sigmoid(z_exp) - 1.0) / z_exp.shape[0]     # d softplus(-z)/dz = D - 1
+    g_pol = _sigmoid(z_pol) / z_pol.shape[0]             # d softplus(z)/dz = D
+    return loss, g_exp, g_pol
+
+
+DISCRIMINATOR_LOSSES = {"ls": least_squares_loss, "ce": cross_entropy_loss}
 
 
 class Discriminator:
@@ -311,12 +356,14 @@ class Discriminator:
 
     p actions, n features; l2 >= 0 weighs a penalty l2/2 ||w||^2 (not on c). The loss on a
     sigmoid saturates, so 0 is fine; a little stops D growing ever surer on separable data.
+    loss: "ls" (`least_squares_loss`, the paper's) or "ce" (`cross_entropy_loss`, GAIL's).
     """
 
-    def __init__(self, n_actions, n_features, *, l2=0.0):
+    def __init__(self, n_actions, n_features, *, l2=0.0, loss="ls"):
         n_actions, n_features = _check_int("n_actions", n_actions, 1), _check_int(
             "n_features", n_features, 1)
         self.l2 = _check_float("l2", l2, allow_zero=True)
+        self.loss = _check_choice("loss", loss, DISCRIMINATOR_LOSSES)
         self.weights = np.zeros((n_actions, n_features))   # w_a, one row per action
         self.bias = np.zeros(n_actions)                     # c_a
 
@@ -336,8 +383,8 @@ class Discriminator:
 
     def _loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
         p = self.weights.shape[0]
-        loss, g_exp, g_pol = least_squares_loss(_sigmoid(self._logits(s_exp, a_exp)),
-                                                _sigmoid(self._logits(s_pol, a_pol)))
+        loss, g_exp, g_pol = DISCRIMINATOR_LOSSES[self.loss](self._logits(s_exp, a_exp),
+                                                             self._logits(s_pol, a_pol))
         loss = loss + 0.5 * self.l2 * np.sum(self.weights ** 2)
         grad_w, grad_c = self.l2 * self.weights, np.zeros(p)
         for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
@@ -369,7 +416,7 @@ class Discriminator:
         return -np.log1p(-d)
 
     def copy(self):
-        other = Discriminator(*self.weights.shape, l2=self.l2)
+        other = Discriminator(*self.weights.shape, l2=self.l2, loss=self.loss)
         other.weights, other.bias = self.weights.copy(), self.bias.copy()
         return other
 
@@ -508,6 +555,13 @@ def _check_observation(obs, n):
     return obs
 
 
+def _check_choice(name, value, allowed):
+    """`value` if it is one of `allowed` (strings); else ValueError listing them."""
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}; got {value!r}")
+    return value
+
+
 def _check_variances(sigma):
     """sigma as a float64 vector of finite variances >= 0 (for `normalization_scale`)."""
     sigma = np.asarray(sigma, dtype=np.float64)
@@ -603,8 +657,8 @@ def _check_demos(demos, n_actions, n_features=None):
 # ---------------------------------------------------------------------------------------------
 
 def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
-          workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, max_steps=None, callback=None,
-          state=None):
+          workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, disc_loss="ls",
+          rollout_reward="sum", max_steps=None, callback=None, state=None, oracle=None):
     """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
 
     Works with any environment with gymnasium's API and a discrete action space
@@ -635,12 +689,21 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
             with the largest eigenvalue of the normalised states' second moment, so with many
             strongly correlated features a smaller step may be needed.
         disc_l2: L2 weight on the discriminator's weights (see Discriminator).
+        disc_loss: the discriminator's loss: "ls", the paper's least squares (default), or "ce",
+            GAIL's cross-entropy, for comparison.
+        rollout_reward: a rollout's reward from its steps' -log(1 - D): "sum" (default, a
+            departure from the paper, see `algorithm_1`) or "mean", the paper's expectation.
         max_steps: cap on the length of a training rollout, or None to let the env end episodes.
         callback: called as callback(state, record) after every iteration, with a TrainState
             snapshot that training never changes afterwards (save it to checkpoint; keep the
             last one to survive Ctrl-C) and that iteration's history record.
         state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
             the same hyperparameters, and is not modified.
+        oracle: None (AILRS), or a DIAGNOSTIC that is not imitation: a function from states
+            (m, n) to the expert's actions (m,). Each step's reward is then 1 where the policy
+            chose the expert's action and 0 elsewhere, the best reward any discriminator could
+            give: it tells a weak reward from a starved search. The discriminator is still
+            trained and recorded, but unused.
 
     Returns:
         (policy, history): the LinearPolicy(theta_T, mu_T, Sigma_T), and the list of one dict
@@ -654,12 +717,16 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         stopped; the last TrainState handed to `callback` is consistent.
     """
     iters = _check_int("iters", iters, 0)
-    config = _check_train_config(n_directions=n_directions, top_k=top_k, step_size=step_size,
-                                 noise=noise, seed=seed, disc_steps=disc_steps, disc_lr=disc_lr,
-                                 disc_l2=disc_l2, max_steps=max_steps)
+    hp = _check_hyperparameters(
+        n_directions=n_directions, top_k=top_k, step_size=step_size, noise=noise,
+        disc_steps=disc_steps, disc_lr=disc_lr, disc_l2=disc_l2, disc_loss=disc_loss,
+        rollout_reward=rollout_reward, seed=seed, max_steps=max_steps)
+    config = dataclasses.asdict(hp)
     workers = _check_int("workers", workers, 1)
     if callback is not None and not callable(callback):
         raise ValueError("callback must be None or callable as callback(state, record)")
+    if oracle is not None and not callable(oracle):
+        raise ValueError("oracle must be None or a function from states (m, n) to actions (m,)")
 
     env_instance, made_here = _resolve_env(env)
     pool = None
@@ -668,20 +735,17 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         demo_obs, demo_actions = _check_demos(demos, n_actions, n_features)
         if state is None:
             t, history = 0, []
-            theta, stat, disc, rng = initialize(n_actions, n_features, seed=config["seed"],
-                                                disc_l2=config["disc_l2"])
+            theta, stat, disc, rng = initialize(n_actions, n_features, hp)
         else:
             t, theta, stat, disc, rng, history = _resumed(state, config, n_actions, n_features,
                                                           iters)
         if workers > 1 and t < iters:
             pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
-        collect = functools.partial(_collect, env_instance, pool, workers, config["max_steps"], {})
+        collect = functools.partial(_collect, env_instance, pool, workers, hp.max_steps, {})
         record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
-        theta, stat, disc = algorithm_1(
-            collect, demo_obs, demo_actions, t, theta, stat, disc, rng, iters=iters,
-            n_directions=config["n_directions"], top_k=config["top_k"],
-            step_size=config["step_size"], noise=config["noise"],
-            disc_steps=config["disc_steps"], disc_lr=config["disc_lr"], after_iteration=record)
+        theta, stat, disc = algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc,
+                                        rng, hp, iters=iters, after_iteration=record,
+                                        oracle=_oracle_on_floats(oracle))
     finally:
         if pool is not None:
             pool.terminate()
@@ -692,18 +756,34 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     return LinearPolicy(theta, *mu_sigma(stat)), record.history
 
 
-def _check_train_config(*, n_directions, top_k, step_size, noise, seed, disc_steps, disc_lr,
-                        disc_l2, max_steps):
-    """The hyperparameters a run keeps (and a resumed run must repeat), checked, as a dict."""
+def _check_hyperparameters(*, n_directions, top_k, step_size, noise, disc_steps, disc_lr,
+                           disc_l2, disc_loss, rollout_reward, seed, max_steps):
+    """The Hyperparameters a run keeps (and a resumed run must repeat), checked."""
     n_directions = _check_int("n_directions", n_directions, 1)
-    config = {"n_directions": n_directions, "top_k": _check_int("top_k", top_k, 1, n_directions),
-              "step_size": _check_float("step_size", step_size),
-              "noise": _check_float("noise", noise), "seed": _check_int("seed", seed, 0),
-              "disc_steps": _check_int("disc_steps", disc_steps, 0),
-              "disc_lr": _check_float("disc_lr", disc_lr),
-              "disc_l2": _check_float("disc_l2", disc_l2, allow_zero=True),
-              "max_steps": None if max_steps is None else _check_int("max_steps", max_steps, 1)}
-    return config
+    return Hyperparameters(
+        n_directions=n_directions, top_k=_check_int("top_k", top_k, 1, n_directions),
+        step_size=_check_float("step_size", step_size), noise=_check_float("noise", noise),
+        disc_steps=_check_int("disc_steps", disc_steps, 0),
+        disc_lr=_check_float("disc_lr", disc_lr),
+        disc_l2=_check_float("disc_l2", disc_l2, allow_zero=True),
+        disc_loss=_check_choice("disc_loss", disc_loss, DISCRIMINATOR_LOSSES),
+        rollout_reward=_check_choice("rollout_reward", rollout_reward, ("sum", "mean")),
+        seed=_check_int("seed", seed, 0),
+        max_steps=None if max_steps is None else _check_int("max_steps", max_steps, 1))
+
+
+def _oracle_on_floats(oracle):
+    """The oracle as `algorithm_1` calls it, on float64 states; None stays None."""
+    if oracle is None:
+        return None
+
+    def on_floats(states):
+        actions = np.asarray(oracle(states))
+        if actions.shape != (len(states),) or not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"the oracle must return one integer action per state; got "
+                             f"shape {actions.shape}, dtype {actions.dtype}")
+        return actions
+    return on_floats
 
 
 def _resumed(state, config, n_actions, n_features, iters):
@@ -748,6 +828,7 @@ class _IterationRecorder:
             raise FloatingPointError("theta became NaN or inf")
         r_plus, r_minus = returns[0::2], returns[1::2]
         keep = top_directions(r_plus, r_minus, self.config["top_k"])
+
         record = {
             "iteration": t - 1,
             "d_expert": float(np.mean(disc.prob(expert_hat, self.demo_actions))),
@@ -1000,12 +1081,12 @@ def _stat_from_arrays(count, mean, m2):
     return stat
 
 
-def _disc_from_arrays(weights, bias, l2):
-    """A Discriminator from its saved weights, bias and l2; bad values: ValueError."""
+def _disc_from_arrays(weights, bias, l2, loss):
+    """A Discriminator from its saved weights, bias, l2 and loss; bad values: ValueError."""
     weights = np.asarray(weights, dtype=np.float64)
     if weights.ndim != 2:
         raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
-    disc = Discriminator(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)))
+    disc = Discriminator(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)), loss=loss)
     disc.weights = _check_array("weights", weights, weights.shape).copy()
     disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
     return disc
@@ -1041,7 +1122,10 @@ def load_state(path):
             raise ValueError(f"theta must be 2-D; got shape {theta.shape}")
         theta = _check_array("theta", theta, theta.shape)
         stat = _stat_from_arrays(arrays["stat_count"], arrays["stat_mean"], arrays["stat_m2"])
-        disc = _disc_from_arrays(arrays["disc_weights"], arrays["disc_bias"], arrays["disc_l2"])
+        if not isinstance(texts["config"], dict):
+            raise ValueError("config must be a dict")
+        disc = _disc_from_arrays(arrays["disc_weights"], arrays["disc_bias"], arrays["disc_l2"],
+                                 texts["config"].get("disc_loss", "ls"))
         if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
             raise ValueError("theta, the running statistic and the discriminator disagree in size")
         history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
@@ -1080,10 +1164,11 @@ def _generator_from_state(rng_state):
 # Expert, AILRS and BC on held-out episodes, and print the paper's comparison. This is the only
 # part of the file that knows the highway; it imports `highway` and `expert` where it needs them.
 
-# Env seeds. train() draws its rollouts' seeds from [0, 2**31 - 1); demonstrations and evaluation
-# use seeds at and above 2**31, so the three sets are disjoint by construction.
+# Env seeds. train() draws its rollouts' seeds from [0, 2**31 - 1); demonstrations, evaluation
+# and the learning curve use seeds at and above 2**31, so the sets are disjoint by construction.
 DEMO_SEED_BASE = 2**31
 EVAL_SEED_BASE = 2**31 + 10**6
+CURVE_SEED_BASE = 2**31 + 2 * 10**6     # the learning curve's episodes (see Config.eval_every)
 
 
 @dataclasses.dataclass
@@ -1106,6 +1191,12 @@ class Config:
     """Step size of the discriminator's gradient descent."""
     disc_l2: float = 0.0
     """L2 weight on the discriminator's weights."""
+    disc_loss: str = "ls"
+    """The discriminator's loss: ls (the paper's least squares) or ce (GAIL's cross-entropy)."""
+    rollout_reward: str = "sum"
+    """A rollout's reward from its steps' -log(1 - D): sum (departure 2) or mean (the paper's)."""
+    reward: str = "discriminator"
+    """discriminator (AILRS), or oracle: a diagnostic rewarding the expert's actions, not imitation."""
     seed: int = 0
     """The one seed of training (directions and training episodes)."""
     workers: int = 0
@@ -1114,6 +1205,10 @@ class Config:
     """Expert episodes recorded as demonstrations (env seeds 2**31 + i)."""
     eval_episodes: int = 20
     """Held-out evaluation episodes per policy (env seeds 2**31 + 10**6 + i)."""
+    eval_every: int = 10
+    """Evaluate θ_t (no noise) every this many iterations for the learning curve; 0: never."""
+    curve_episodes: int = 5
+    """Held-out episodes of each learning-curve point (env seeds 2**31 + 2·10**6 + i)."""
     bc_steps: int = 2000
     """Gradient steps of the behaviour-cloning fit."""
     n_rays: int = 16
@@ -1122,6 +1217,11 @@ class Config:
     """Episode length in seconds (decisions at 2 Hz)."""
     vehicles: int = 12
     """Other vehicles on the highway."""
+
+
+# The settings that take one of a few words (the command line offers them as choices).
+CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "rollout_reward": ("sum", "mean"),
+           "reward": ("discriminator", "oracle")}
 
 
 def env_config(config):
@@ -1252,19 +1352,26 @@ def bc_accuracy(theta, mu, sigma, observations, actions):
 # ---------------------------------------------------------------------------------------------
 
 RESULT_METRICS = ("speed", "lane_changes", "lane_changes_normalized", "lane_change_reward",
-                  "overtakes", "collisions_per_100", "return", "agreement")
+                  "overtakes", "collisions_per_100", "return", "agreement", "action_switches")
 
 
-def evaluate(env, act, expert, episodes):
-    """Run the policy ``act`` (observation → action) on the held-out seeds: per-episode metrics
-    plus agreement with the expert, the share of the policy's own visited states where the
-    expert would have chosen the same action."""
-    from expert import run_episode
+def evaluate(env, policy, expert, episodes, seed_base=EVAL_SEED_BASE):
+    """Run `policy` on held-out episodes (env seeds seed_base + i), all at once in a batch:
+    per-episode metrics (see `expert.episode_metrics`), plus
+
+    * agreement: the share of the policy's own visited states where the expert would have
+      chosen the same action;
+    * action_switches: how many times the chosen action differs from the previous step's.
+
+    `policy` is a LinearPolicy, an Expert, or any callable obs → action without state.
+    """
+    from expert import run_episodes
     rows = []
-    for i in range(episodes):
-        observations, actions, metrics = run_episode(env, act, EVAL_SEED_BASE + i)
+    for observations, actions, metrics in run_episodes(
+            env, policy, [seed_base + i for i in range(episodes)]):
         expert_actions = np.array([expert(obs) for obs in observations])
         metrics["agreement"] = float(np.mean(expert_actions == actions))
+        metrics["action_switches"] = float(np.count_nonzero(actions[1:] != actions[:-1]))
         rows.append(metrics)
     return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in rows[0]}
 
@@ -1283,6 +1390,7 @@ def summarize_results(per_policy):
             "collisions_per_100": 100.0 * m["collision"],
             "return": m["return"],
             "agreement": m["agreement"],
+            "action_switches": m["action_switches"],
         }
         out[name] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))}
                      for k, v in values.items()}
@@ -1294,7 +1402,8 @@ def format_results(results):
     labels = {"speed": "speed km/h", "lane_changes": "lane changes",
               "lane_changes_normalized": "lane ch. / expert", "lane_change_reward": "lane-ch. reward",
               "overtakes": "overtakes", "collisions_per_100": "collisions/100",
-              "return": "env return", "agreement": "agreement"}
+              "return": "env return", "agreement": "agreement",
+              "action_switches": "action switches"}
     lines = [f"{'':8s}" + "".join(f"{labels[k]:>19s}" for k in RESULT_METRICS)]
     for name, r in results.items():
         lines.append(f"{name:8s}" + "".join(
@@ -1309,8 +1418,11 @@ def format_results(results):
     return "\n".join(lines)
 
 
-def plot_results(results, history, folder):
-    """PNG figures (the paper's two figures and the learning curve), if matplotlib is there."""
+def plot_results(results, history, folder, curve=()):
+    """PNG figures (the paper's two figures and the learning curve), if matplotlib is there.
+
+    history: `train`'s per-iteration records; curve: theta_t's learning-curve points
+    (`read_curve`)."""
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -1331,7 +1443,7 @@ def plot_results(results, history, folder):
         plt.close(fig)
         written.append(fname)
     if history:
-        fig, axes = plt.subplots(1, 3, figsize=(11, 3))
+        fig, axes = plt.subplots(1, 4, figsize=(14, 3))
         it = [r["iteration"] for r in history]
         axes[0].plot(it, [r["reward_mean"] for r in history])
         axes[0].set_title("mean discriminator return")
@@ -1339,8 +1451,14 @@ def plot_results(results, history, folder):
         axes[1].plot(it, [r["d_policy"] for r in history], label="policy")
         axes[1].set_title("mean D")
         axes[1].legend()
-        axes[2].plot(it, [r["info_mean"].get("speed", np.nan) for r in history])
-        axes[2].set_title("rollout speed km/h")
+        axes[2].plot(it, [r["info_mean"].get("speed", np.nan) for r in history],
+                     label="perturbed rollouts")
+        axes[2].plot([p["iteration"] for p in curve], [p["eval_speed"] for p in curve],
+                     "o-", label="θ_t, held out")
+        axes[2].set_title("speed km/h")
+        axes[2].legend()
+        axes[3].plot([p["iteration"] for p in curve], [p["eval_agreement"] for p in curve], "o-")
+        axes[3].set_title("θ_t's agreement with the expert")
         for ax in axes:
             ax.set_xlabel("iteration")
         fig.tight_layout()
@@ -1394,28 +1512,69 @@ def _read_config(folder):
         raise ValueError(f"{path}: not a valid run config: {error}") from None
 
 
+# One row an iteration. speed, lane_changes and collision are means over that iteration's 2N
+# perturbed training rollouts; the eval_ columns are theta_t's own (no noise) on the learning
+# curve's held-out episodes, every Config.eval_every iterations (empty in between).
 PROGRESS_COLUMNS = ("iteration", "d_expert", "d_policy", "reward_mean", "reward_max",
                     "disc_loss", "sigma_r", "episode_length_mean", "env_return_mean", "speed",
-                    "lane_changes", "collision", "seconds")
+                    "lane_changes", "collision", "theta_norm", "seconds", "eval_agreement",
+                    "eval_speed", "eval_lane_changes", "eval_collisions")
+CURVE_COLUMNS = PROGRESS_COLUMNS[-4:]
 
 
-def _progress_row(record):
+def _progress_row(record, point):
     info = record["info_mean"]
-    values = [record.get(k, info.get(k, float("nan"))) for k in PROGRESS_COLUMNS]
+    values = [point.get(k, record.get(k, info.get(k, ""))) for k in PROGRESS_COLUMNS]
     return ",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in values)
 
 
-def _progress_line(record, iters, elapsed, first):
+def _progress_line(record, point, iters, elapsed, first):
     """One printed line per iteration; ``first`` is the iteration this session started at."""
     info = record["info_mean"]
     done = record["iteration"] + 1
     eta = elapsed / (done - first) * (iters - done)
-    return (f"iter {done:4d}/{iters}  D(expert) {record['d_expert']:.2f}  "
+    line = (f"iter {done:4d}/{iters}  D(expert) {record['d_expert']:.2f}  "
             f"D(policy) {record['d_policy']:.2f}  reward {record['reward_mean']:7.2f}  "
             f"speed {info.get('speed', float('nan')):5.1f} km/h  "
             f"lane changes {info.get('lane_changes', float('nan')):4.1f}  "
             f"collisions {100 * info.get('collision', float('nan')):3.0f}%  "
             f"{elapsed:6.1f} s  ETA {eta:5.0f} s")
+    if point:
+        line += (f"  | θ_t: agreement {point['eval_agreement']:.2f}  speed "
+                 f"{point['eval_speed']:.1f}  lane changes {point['eval_lane_changes']:.1f}")
+    return line
+
+
+def learning_curve_point(env, policy, expert, config):
+    """theta_t's agreement, speed, lane changes and collisions per 100 on the learning curve's
+    held-out episodes. Measurement only: nothing in training reads it."""
+    m = evaluate(env, policy, expert, config.curve_episodes, CURVE_SEED_BASE)
+    return {"eval_agreement": float(np.mean(m["agreement"])),
+            "eval_speed": float(np.mean(m["speed"])),
+            "eval_lane_changes": float(np.mean(m["lane_changes"])),
+            "eval_collisions": 100.0 * float(np.mean(m["collision"]))}
+
+
+def expert_oracle(expert):
+    """The --reward oracle diagnostic: states (m, n) float64 → the expert's actions (m,)."""
+    return lambda states: np.array([expert(s) for s in np.asarray(states, dtype=np.float32)],
+                                   dtype=np.int64)
+
+
+def read_curve(folder):
+    """The learning curve from progress.csv: [{iteration, eval_agreement, ...}] (may be [])."""
+    import csv
+    try:
+        with open(os.path.join(folder, "progress.csv"), newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError:
+        return []
+    curve = []
+    for row in rows:
+        if all(row.get(k) for k in CURVE_COLUMNS):
+            curve.append({"iteration": int(row["iteration"]) + 1,
+                          **{k: float(row[k]) for k in CURVE_COLUMNS}})
+    return curve
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1449,15 +1608,15 @@ def run_evaluation(config, folder, policy, demos, history):
     started = time.perf_counter()
     per_policy = {
         "expert": evaluate(env, expert, expert, config.eval_episodes),
-        "ailrs": evaluate(env, policy.act, expert, config.eval_episodes),
-        "bc": evaluate(env, bc_policy.act, expert, config.eval_episodes),
+        "ailrs": evaluate(env, policy, expert, config.eval_episodes),
+        "bc": evaluate(env, bc_policy, expert, config.eval_episodes),
     }
     results = summarize_results(per_policy)
     print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy "
           f"({time.perf_counter() - started:.1f} s), mean ± std over episodes\n")
     print(format_results(results))
     _write_text(os.path.join(folder, "results.json"), json.dumps(results, indent=2) + "\n")
-    figures = plot_results(results, history, folder)
+    figures = plot_results(results, history, folder, read_curve(folder))
     print(f"\nwrote {os.path.join(folder, 'results.json')}"
           + (f" and {', '.join(figures)}" if figures else ""))
     return results
@@ -1473,13 +1632,20 @@ def run_training(config, folder, demos, state=None):
     last = {"state": state}
     first = 0 if state is None else state.iteration
     started = time.perf_counter()
+    from expert import Expert
+    env = make_highway(config)
+    expert = Expert.for_env(env)
 
     def checkpoint(snapshot, record):
+        t = snapshot.iteration
+        point = {}
+        if config.eval_every and (t % config.eval_every == 0 or t == config.iters):
+            point = learning_curve_point(env, snapshot.policy(), expert, config)
         save_state(os.path.join(folder, "state.npz"), snapshot)
         with open(progress_path, "a") as f:
-            f.write(_progress_row(record) + "\n")
+            f.write(_progress_row(record, point) + "\n")
         last["state"] = snapshot
-        print(_progress_line(record, config.iters, time.perf_counter() - started, first),
+        print(_progress_line(record, point, config.iters, time.perf_counter() - started, first),
               flush=True)
 
     try:
@@ -1487,13 +1653,14 @@ def run_training(config, folder, demos, state=None):
             highway_maker(config), demos, iters=config.iters,
             n_directions=config.n_directions, top_k=config.top_k, step_size=config.step_size,
             noise=config.noise, seed=config.seed, workers=workers, disc_steps=config.disc_steps,
-            disc_lr=config.disc_lr, disc_l2=config.disc_l2, callback=checkpoint, state=state)
+            disc_lr=config.disc_lr, disc_l2=config.disc_l2, disc_loss=config.disc_loss,
+            rollout_reward=config.rollout_reward, callback=checkpoint, state=state,
+            oracle=expert_oracle(expert) if config.reward == "oracle" else None)
         interrupted = False
     except KeyboardInterrupt:
         interrupted = True
         snapshot = last["state"]
         if snapshot is None:  # stopped during the first iteration: the initial policy
-            env = make_highway(config)
             policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
             history = []
         else:
@@ -1566,6 +1733,7 @@ def _parser():
         default = getattr(defaults, field.name)
         parser.add_argument("--" + field.name.replace("_", "-"), type=type(default),
                             default=None, metavar=field.name.upper(),
+                            choices=CHOICES.get(field.name),
                             help=f"{docs[field.name]} (default {default})")
     parser.add_argument("--demos", metavar="PATH", help="reuse these demonstrations (.npz)")
     parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<time>-seed<seed>)")
@@ -1591,7 +1759,11 @@ def _validate(config):
               ("bc_steps", config.bc_steps >= 0, ">= 0"), ("n_rays", config.n_rays >= 1, ">= 1"),
               ("episode_seconds", np.isfinite(config.episode_seconds)
                and config.episode_seconds > 0, "> 0"),
-              ("vehicles", config.vehicles >= 0, ">= 0")]
+              ("vehicles", config.vehicles >= 0, ">= 0"),
+              ("eval_every", config.eval_every >= 0, ">= 0"),
+              ("curve_episodes", config.curve_episodes >= 1, ">= 1")]
+    checks += [(name, getattr(config, name) in allowed, f"one of {', '.join(allowed)}")
+               for name, allowed in CHOICES.items()]
     for name, ok, allowed in checks:
         if not ok:
             raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got "

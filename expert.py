@@ -236,6 +236,40 @@ def episode_metrics(infos, rewards):
     )
 
 
+def run_episodes(env, policy, seeds):
+    """Episodes of ``policy`` from env seeds ``seeds``, all at once in a batch of ``env``'s
+    configuration (`highway.HighwayBatch`). Returns [(obs, actions, metrics)], one an episode,
+    the same as `run_episode` would give one by one.
+
+    ``policy`` has ``act_batch(observations (B, n)) → actions (B,)`` (as `ailrs.LinearPolicy`
+    has), or is a callable obs → action, called on each running episode's observation in turn;
+    it must not keep state between calls (`RandomPolicy` does: record it with `run_episode`).
+    """
+    batch = env.batch_of(len(seeds))
+    obs, _ = batch.reset(seeds=list(seeds))
+    observations, actions, infos, rewards = [], [], [], []
+    act_batch = getattr(policy, "act_batch", None)
+    while not batch.done.all():
+        running = ~batch.done
+        if act_batch is not None:
+            action = np.asarray(act_batch(obs), dtype=np.int64)
+        else:
+            action = np.array([int(policy(o)) if r else 0 for o, r in zip(obs, running)])
+        observations.append(obs)
+        actions.append(action)
+        obs, reward, _, _, info = batch.step(action)
+        infos.append((running, info))
+        rewards.append(reward)
+    episodes = []
+    for b in range(len(seeds)):
+        steps = [t for t, (running, _) in enumerate(infos) if running[b]]
+        episode_infos = [batch.info_of(b, infos[t][1]) for t in steps]
+        episodes.append((np.array([observations[t][b] for t in steps], dtype=np.float32),
+                         np.array([actions[t][b] for t in steps], dtype=np.int64),
+                         episode_metrics(episode_infos, [float(rewards[t][b]) for t in steps])))
+    return episodes
+
+
 def run_episode(env, policy, seed):
     """One episode of ``policy`` (a callable obs → action). Returns (obs, actions, metrics)."""
     obs, _ = env.reset(seed=seed)

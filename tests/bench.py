@@ -1,13 +1,15 @@
 """Benchmarks: prints figures, asserts nothing (pytest does not collect this file).
 
-    python tests/bench.py            # highway decision steps per second, one core
+    python tests/bench.py            # decision steps per second, one env and a batch of 32,
+                                     # and the training loop batched and one by one (one core)
     python tests/bench.py --quick    # shorter runs
     python tests/bench.py --sweep search         # AILRS settings: agreement, speed, collisions (slow)
     python tests/bench.py --sweep discriminator  # a second round
     python tests/bench.py --dagger               # what agreement the linear policy class can reach
 
-Each figure is the best of three runs of ``--steps`` decision steps with uniformly random
-actions (episodes are reset as they end), in this one process.
+Each speed is the best of three runs of ``--steps`` decision steps with uniformly random
+actions (episodes are reset as they end), in this one process; a batch counts the steps of all
+its episodes.
 """
 
 import argparse
@@ -19,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # the project's modules
 
-from highway import DEFAULTS, Highway  # noqa: E402
+from highway import DEFAULTS, Highway, HighwayBatch  # noqa: E402
 
 # highway-env's highway-v0: 4 lanes, 50 vehicles, 15 Hz physics, 1 Hz decisions; with
 # LidarObservation's 16 cells up to 60 m. highway-v0 itself does about 5.3 decision steps a
@@ -41,6 +43,59 @@ def steps_per_second(config, steps, seed=0, repeats=3):
             if terminated or truncated:
                 env.reset()
         best = max(best, steps / (time.perf_counter() - start))
+    return best
+
+
+def batch_steps_per_second(config, steps, size=32, seed=0, repeats=3):
+    """Best of ``repeats`` runs: decision steps per second of a batch of ``size`` episodes with
+    random actions, counting every running episode's step; the batch is reset when all end."""
+    best = 0.0
+    for r in range(repeats):
+        batch = HighwayBatch(size, **config)
+        rng = np.random.default_rng(seed + r)
+        batch.reset(seeds=[seed + r + size * k for k in range(size)])
+        done, start = 0, time.perf_counter()
+        while done < steps:
+            done += int(np.count_nonzero(~batch.done))
+            batch.step(rng.integers(0, 5, size))
+            if batch.done.all():
+                batch.reset()
+        best = max(best, done / (time.perf_counter() - start))
+    return best
+
+
+class OneByOne:
+    """The highway without `batch_of`, so that `ailrs.train` runs its rollouts one by one."""
+
+    def __init__(self, **config):
+        self.env = Highway(**config)
+        self.action_space, self.observation_space = (self.env.action_space,
+                                                     self.env.observation_space)
+
+    def reset(self, *, seed=None, options=None):
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        return self.env.step(action)
+
+
+def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):
+    """Best of ``repeats``: seconds per AILRS iteration in one process (the experiment's
+    highway, its demonstrations, N = 16), from the second iteration on."""
+    import functools
+
+    import ailrs
+    from expert import Expert, record
+
+    config = ailrs.Config(**settings)
+    env = Highway(**ailrs.env_config(config))
+    demos = record(env, Expert.for_env(env), 5, ailrs.DEMO_SEED_BASE)
+    best = float("inf")
+    for _ in range(repeats):
+        _, history = ailrs.train(functools.partial(make_env, **ailrs.env_config(config)), demos,
+                                 iters=iters, n_directions=config.n_directions,
+                                 top_k=config.top_k, workers=1)
+        best = min(best, float(np.mean([r["seconds"] for r in history[1:]])))
     return best
 
 
@@ -180,13 +235,21 @@ def main(argv=None):
              f"{d['physics_hz']}/{d['decision_hz']} Hz, {d['n_rays']} rays)", {}),
             ("paper's LIDAR (defaults with 360 rays)", dict(n_rays=360)),
             ("highway-v0 settings (4 lanes, 50 vehicles, 15/1 Hz, 16 rays)", HIGHWAY_V0)]
-    print(f"{'setting':64s} {'steps/s':>9s}")
+    rows.insert(1, ("the experiment's highway (defaults with 16 rays)", dict(n_rays=16)))
+    print(f"decision steps per second, one process; {'one env':>9s} {'batch of 32':>12s}")
     for name, config in rows:
-        sps = steps_per_second(config, steps)
-        extra = ""
+        single = steps_per_second(config, steps)
+        batched = batch_steps_per_second(config, 4 * steps)
+        extra = f"  ({batched / single:.1f}x)"
         if config is HIGHWAY_V0:
-            extra = f"  ({sps / HIGHWAY_V0_STEPS_PER_SECOND:.0f}x highway-v0's 5.3)"
-        print(f"{name:64s} {sps:9.0f}{extra}")
+            extra += (f"  ({single / HIGHWAY_V0_STEPS_PER_SECOND:.0f}x and "
+                      f"{batched / HIGHWAY_V0_STEPS_PER_SECOND:.0f}x highway-v0's 5.3)")
+        print(f"{name:64s} {single:9.0f} {batched:12.0f}{extra}")
+    one_by_one = training_seconds_per_iteration(OneByOne)
+    batched = training_seconds_per_iteration(Highway)
+    print(f"\nthe training loop, one process, N = 16 (32 rollouts an iteration), seconds an "
+          f"iteration:\n  one by one {one_by_one:.3f}   batched {batched:.3f}   "
+          f"({one_by_one / batched:.1f}x)")
     return 0
 
 

@@ -61,12 +61,13 @@ def test_lane_changes_are_normalised_by_the_experts():
     per_policy = {"expert": {"lane_changes": np.array([4.0, 6.0]), "speed": np.zeros(2),
                              "lane_change_reward": np.zeros(2), "overtakes": np.zeros(2),
                              "collision": np.array([0.0, 1.0]), "return": np.zeros(2),
-                             "agreement": np.ones(2)}}
+                             "agreement": np.ones(2), "action_switches": np.array([3.0, 5.0])}}
     per_policy["ailrs"] = dict(per_policy["expert"], lane_changes=np.array([10.0, 0.0]))
     results = ailrs.summarize_results(per_policy)
     assert results["ailrs"]["lane_changes_normalized"]["mean"] == pytest.approx(1.0)
     assert results["ailrs"]["lane_changes_normalized"]["std"] == pytest.approx(5.0 / 5.0)
     assert results["expert"]["collisions_per_100"]["mean"] == 50.0
+    assert results["expert"]["action_switches"] == {"mean": 4.0, "std": 1.0}
 
 
 def test_resume_equals_uninterrupted(tiny_run, tmp_path):
