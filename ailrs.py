@@ -42,7 +42,9 @@ class Hyperparameters:
     disc_lr: float                # their step size
     disc_l2: float                # L2 weight on D's weights
     disc_loss: str                # "ls", the paper's least squares; "ce", GAIL's cross-entropy
+    disc_features: str            # D's inputs: "linear", the normalised state, or "quadratic"
     rollout_reward: str           # a rollout's reward: "sum" over its steps, or the "mean"
+    relative_noise: float         # 0, or the least size of nu delta relative to theta
     seed: int                     # the seed every random draw derives from
     max_steps: "int | None"       # cap on a training rollout's length (None: the env's)
 
@@ -52,7 +54,8 @@ def initialize(n_actions, n_features, hp):
     (D = 1/2 everywhere), and the run's one random generator."""
     theta = np.zeros((n_actions, n_features))
     stat = RunningStat(n_features)          # empty: mu_0 = 0, Sigma_0 = I (see mu_sigma)
-    disc = Discriminator(n_actions, n_features, l2=hp.disc_l2, loss=hp.disc_loss)
+    disc = Discriminator(n_actions, n_features, l2=hp.disc_l2, loss=hp.disc_loss,
+                         features=hp.disc_features)
     return theta, stat, disc, np.random.default_rng(hp.seed)
 
 
@@ -76,13 +79,15 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
         # (common random numbers), so r+ - r- measures the direction, not the luck of two
         # different episodes. ARS gives every rollout its own episode.
         env_seeds = rng.integers(0, 2**31 - 1, size=hp.n_directions)
+        # EXPERIMENTAL: nu_t = max(nu, relative_noise ||theta_t|| / sqrt(p n)).
+        nu = max(hp.noise, hp.relative_noise * float(np.linalg.norm(theta)) / np.sqrt(theta.size))
 
         # "Collect 2N rollouts and their corresponding rewards using the 2N policies
         #  pi_{t,+-delta_i}(s) = (theta_t +- nu delta_i) diag(Sigma_t)^-1/2 (s - mu_t)",
         #  in the order +delta_1, -delta_1, +delta_2, ...
         thetas, seeds = [], []
         for i in range(hp.n_directions):
-            thetas += [theta + hp.noise * deltas[i], theta - hp.noise * deltas[i]]
+            thetas += [theta + nu * deltas[i], theta - nu * deltas[i]]
             seeds += [int(env_seeds[i]), int(env_seeds[i])]
         rollouts = collect(thetas, mu, sigma, seeds)   # PLUMBING: here, or in worker processes
         policy_obs = np.concatenate([r.observations for r in rollouts])
@@ -344,6 +349,14 @@ def cross_entropy_loss(z_exp, z_pol):
 DISCRIMINATOR_LOSSES = {"ls": least_squares_loss, "ce": cross_entropy_loss}
 
 
+def quadratic_features(states):
+    """[s_hat, s_hat^2]: D's inputs for disc_features="quadratic", (m, 2n)."""
+    return np.concatenate([states, states * states], axis=1)
+
+
+DISCRIMINATOR_FEATURES = {"linear": None, "quadratic": quadratic_features}
+
+
 class Discriminator:
     """D(s_hat, a) = sigmoid(w_a . s_hat + c_a): "this pair is the expert's", on normalised states.
 
@@ -359,17 +372,26 @@ class Discriminator:
     loss: "ls" (`least_squares_loss`, the paper's) or "ce" (`cross_entropy_loss`, GAIL's).
     """
 
-    def __init__(self, n_actions, n_features, *, l2=0.0, loss="ls"):
+    def __init__(self, n_actions, n_features, *, l2=0.0, loss="ls", features="linear"):
         n_actions, n_features = _check_int("n_actions", n_actions, 1), _check_int(
             "n_features", n_features, 1)
         self.l2 = _check_float("l2", l2, allow_zero=True)
         self.loss = _check_choice("loss", loss, DISCRIMINATOR_LOSSES)
-        self.weights = np.zeros((n_actions, n_features))   # w_a, one row per action
-        self.bias = np.zeros(n_actions)                     # c_a
+        self.features = _check_choice("features", features, DISCRIMINATOR_FEATURES)
+        width = n_features if features == "linear" else 2 * n_features
+        self.n_features = n_features
+        self.weights = np.zeros((n_actions, width))   # w_a, one row per action
+        self.bias = np.zeros(n_actions)                # c_a
+
+    def _inputs(self, states):
+        """What D sees of normalised states: themselves, or richer features of them."""
+        transform = DISCRIMINATOR_FEATURES[self.features]
+        return states if transform is None else transform(states)
 
     def _logits(self, states, actions):
-        """w_a . s_hat + c_a for every pair; (m,)."""
-        return (states @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
+        """w_a . f(s_hat) + c_a for every pair; (m,)."""
+        inputs = self._inputs(states)
+        return (inputs @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
 
     def prob(self, states, actions):
         """D(s_hat, a) for normalised states (m, n) and int actions (m,): array (m,)."""
@@ -388,10 +410,10 @@ class Discriminator:
         loss = loss + 0.5 * self.l2 * np.sum(self.weights ** 2)
         grad_w, grad_c = self.l2 * self.weights, np.zeros(p)
         for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
-            # dz_j/dw_a = s_hat_j if a_j == a else 0; dz_j/dc_a = [a_j == a].
+            # dz_j/dw_a = f(s_hat_j) if a_j == a else 0; dz_j/dc_a = [a_j == a].
             per_action = np.zeros((states.shape[0], p))
             per_action[np.arange(states.shape[0]), actions] = g
-            grad_w = grad_w + per_action.T @ states
+            grad_w = grad_w + per_action.T @ self._inputs(states)
             grad_c = grad_c + per_action.sum(axis=0)
         return float(loss), grad_w, grad_c
 
@@ -416,7 +438,8 @@ class Discriminator:
         return -np.log1p(-d)
 
     def copy(self):
-        other = Discriminator(*self.weights.shape, l2=self.l2, loss=self.loss)
+        other = Discriminator(self.weights.shape[0], self.n_features, l2=self.l2, loss=self.loss,
+                              features=self.features)
         other.weights, other.bias = self.weights.copy(), self.bias.copy()
         return other
 
@@ -467,12 +490,14 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
 # its `collect` and `after_iteration`. Then the resumable training state, the experiment on the
 # highway (demonstrations, the BC baseline, evaluation, the comparison) and the command line.
 
-import functools       # noqa: E402  (the plumbing's imports live with the plumbing)
+import errno           # noqa: E402  (the plumbing's imports live with the plumbing)
+import functools       # noqa: E402
+import glob            # noqa: E402
+import hashlib         # noqa: E402
 import json            # noqa: E402
 import multiprocessing  # noqa: E402
 import os              # noqa: E402
 import signal          # noqa: E402
-import sys             # noqa: E402
 import tempfile        # noqa: E402
 import time            # noqa: E402
 import zipfile         # noqa: E402
@@ -611,7 +636,7 @@ def _check_ars_update(theta, deltas, r_plus, r_minus, step_size, top_k):
 
 def _check_pairs(disc, name, states, actions):
     """Normalised states (m, n) and actions (m,) that fit the discriminator `disc`."""
-    states = _check_array(f"{name} states", states, (None, disc.weights.shape[1]))
+    states = _check_array(f"{name} states", states, (None, disc.n_features))
     actions = _check_actions(f"{name} actions", actions, states.shape[0], disc.weights.shape[0])
     return states, actions
 
@@ -658,7 +683,8 @@ def _check_demos(demos, n_actions, n_features=None):
 
 def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
           workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, disc_loss="ls",
-          rollout_reward="sum", max_steps=None, callback=None, state=None, oracle=None):
+          disc_features="linear", rollout_reward="sum", relative_noise=0.0, max_steps=None,
+          callback=None, state=None, oracle=None):
     """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
 
     Works with any environment with gymnasium's API and a discrete action space
@@ -720,7 +746,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     hp = _check_hyperparameters(
         n_directions=n_directions, top_k=top_k, step_size=step_size, noise=noise,
         disc_steps=disc_steps, disc_lr=disc_lr, disc_l2=disc_l2, disc_loss=disc_loss,
-        rollout_reward=rollout_reward, seed=seed, max_steps=max_steps)
+        disc_features=disc_features, rollout_reward=rollout_reward,
+        relative_noise=relative_noise, seed=seed, max_steps=max_steps)
     config = dataclasses.asdict(hp)
     workers = _check_int("workers", workers, 1)
     if callback is not None and not callable(callback):
@@ -733,6 +760,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     try:
         n_actions, n_features = _env_sizes(env_instance)    # p, n
         demo_obs, demo_actions = _check_demos(demos, n_actions, n_features)
+        config["demos_sha256"] = _pairs_digest(demo_obs, demo_actions)   # resume only with them
         if state is None:
             t, history = 0, []
             theta, stat, disc, rng = initialize(n_actions, n_features, hp)
@@ -757,7 +785,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
 
 
 def _check_hyperparameters(*, n_directions, top_k, step_size, noise, disc_steps, disc_lr,
-                           disc_l2, disc_loss, rollout_reward, seed, max_steps):
+                           disc_l2, disc_loss, disc_features, rollout_reward, relative_noise,
+                           seed, max_steps):
     """The Hyperparameters a run keeps (and a resumed run must repeat), checked."""
     n_directions = _check_int("n_directions", n_directions, 1)
     return Hyperparameters(
@@ -767,9 +796,23 @@ def _check_hyperparameters(*, n_directions, top_k, step_size, noise, disc_steps,
         disc_lr=_check_float("disc_lr", disc_lr),
         disc_l2=_check_float("disc_l2", disc_l2, allow_zero=True),
         disc_loss=_check_choice("disc_loss", disc_loss, DISCRIMINATOR_LOSSES),
+        disc_features=_check_choice("disc_features", disc_features, DISCRIMINATOR_FEATURES),
         rollout_reward=_check_choice("rollout_reward", rollout_reward, ("sum", "mean")),
+        relative_noise=_check_float("relative_noise", relative_noise, allow_zero=True),
         seed=_check_int("seed", seed, 0),
         max_steps=None if max_steps is None else _check_int("max_steps", max_steps, 1))
+
+
+def _pairs_digest(observations, actions):
+    """SHA-256 of demonstrations as `train` sees them (float64 states, int64 actions)."""
+    digest = hashlib.sha256(np.ascontiguousarray(observations, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(actions, dtype=np.int64).tobytes())
+    return digest.hexdigest()
+
+
+def demos_digest(demos):
+    """The digest `train` pins a run's demonstrations by (see TrainState.config)."""
+    return _pairs_digest(*_check_demos(demos, np.iinfo(np.int64).max))
 
 
 def _oracle_on_floats(oracle):
@@ -877,9 +920,12 @@ def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
 
 
 def _init_worker(env):
-    """Pool initializer: make this worker's own environment; leave Ctrl-C to the parent."""
+    """Pool initializer: make this worker's own environment; leave Ctrl-C to the parent, and
+    die quietly on the SIGTERM with which the parent stops its pool (whatever handler the
+    parent had installed, which a forked worker would inherit)."""
     global _worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _worker = (_resolve_env(env)[0], {})
 
 
@@ -1017,13 +1063,26 @@ class TrainState:
 
 
 def write_atomic(path, write):
-    """Write a file atomically: ``write(f)`` fills a temp file in the same folder (binary mode),
-    which is synced and renamed over ``path``, so ``path`` always holds either the old file or the
-    complete new one, even if the process dies while writing."""
+    """Write a file atomically: ``write(f)`` fills a temporary file beside ``path`` (binary
+    mode), which is synced and renamed over ``path``, so ``path`` always holds either the old
+    file or the complete new one, even if the process dies while writing.
+
+    The file gets the mode open() would give it (0666 less the umask), not mkstemp's 0600, and
+    temporary files that a killed process left behind for the same ``path`` are removed first.
+    """
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
+    folder, name = os.path.split(os.path.abspath(path))
+    prefix = f".{name}.tmp-"
+    for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(prefix) + "*")):
+        try:
+            os.unlink(stale)
+        except FileNotFoundError:
+            pass
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=prefix)
     try:
+        mask = os.umask(0o022)   # read the umask (only by setting it), then restore it
+        os.umask(mask)
+        os.fchmod(fd, 0o666 & ~mask)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -1033,6 +1092,39 @@ def write_atomic(path, write):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def npz_headers(path, max_bytes):
+    """{name: (shape, dtype)} of every array in a .npz file, read from the .npy headers alone.
+
+    No array data is read, so a hostile file costs milliseconds, not its inflated size. Refused
+    with ValueError: a member that is not a .npy array, an object array (it would need pickle),
+    a header that disagrees with the size stored in the zip, or arrays that would take more
+    than ``max_bytes`` together.
+    """
+    headers, total = {}, 0
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            name = info.filename[:-4] if info.filename.endswith(".npy") else None
+            if name is None:
+                raise ValueError(f"member {info.filename!r} is not a .npy array")
+            with archive.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read(f)
+                header_bytes = f.tell()
+            if dtype.hasobject:
+                raise ValueError(f"array {name!r} holds Python objects (it would need pickle)")
+            size = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+            if info.file_size != header_bytes + size:
+                raise ValueError(f"array {name!r} declares {shape} {dtype} ({size} bytes) but "
+                                 f"stores {info.file_size - header_bytes}")
+            total += size
+            if total > max_bytes:
+                raise ValueError(f"the arrays would take more than {max_bytes} bytes")
+            headers[name] = (tuple(shape), dtype)
+    return headers
 
 
 def _json_array(value):
@@ -1081,12 +1173,17 @@ def _stat_from_arrays(count, mean, m2):
     return stat
 
 
-def _disc_from_arrays(weights, bias, l2, loss):
-    """A Discriminator from its saved weights, bias, l2 and loss; bad values: ValueError."""
+def _disc_from_arrays(weights, bias, l2, loss, features):
+    """A Discriminator from its saved weights, bias, l2, loss and features; bad values:
+    ValueError."""
     weights = np.asarray(weights, dtype=np.float64)
     if weights.ndim != 2:
         raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
-    disc = Discriminator(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)), loss=loss)
+    width = weights.shape[1] if features == "linear" else weights.shape[1] // 2
+    disc = Discriminator(weights.shape[0], width, l2=float(np.asarray(l2)), loss=loss,
+                         features=features)
+    if disc.weights.shape != weights.shape:
+        raise ValueError(f"weights of shape {weights.shape} do not fit {features} features")
     disc.weights = _check_array("weights", weights, weights.shape).copy()
     disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
     return disc
@@ -1125,8 +1222,10 @@ def load_state(path):
         if not isinstance(texts["config"], dict):
             raise ValueError("config must be a dict")
         disc = _disc_from_arrays(arrays["disc_weights"], arrays["disc_bias"], arrays["disc_l2"],
-                                 texts["config"].get("disc_loss", "ls"))
-        if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
+                                 texts["config"].get("disc_loss", "ls"),
+                                 texts["config"].get("disc_features", "linear"))
+        if (stat.mean.shape[0] != theta.shape[1] or disc.n_features != theta.shape[1]
+                or disc.weights.shape[0] != theta.shape[0]):
             raise ValueError("theta, the running statistic and the discriminator disagree in size")
         history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
         if not isinstance(history, list) or len(history) != int(iteration) or \
@@ -1193,8 +1292,14 @@ class Config:
     """L2 weight on the discriminator's weights."""
     disc_loss: str = "ls"
     """The discriminator's loss: ls (the paper's least squares) or ce (GAIL's cross-entropy)."""
+    disc_features: str = "linear"
+    """The discriminator's inputs: linear (the normalised state) or quadratic (it and its squares)."""
     rollout_reward: str = "sum"
     """A rollout's reward from its steps' -log(1 - D): sum (departure 2) or mean (the paper's)."""
+    relative_noise: float = 0.0
+    """0, or the least size of the perturbations ν δ relative to θ (ν_t ≥ this ‖θ_t‖ / √(p n))."""
+    rollout_steps: int = 0
+    """Cap on a training rollout's decision steps; 0: the whole episode."""
     reward: str = "discriminator"
     """discriminator (AILRS), or oracle: a diagnostic rewarding the expert's actions, not imitation."""
     seed: int = 0
@@ -1219,9 +1324,61 @@ class Config:
     """Other vehicles on the highway."""
 
 
-# The settings that take one of a few words (the command line offers them as choices).
-CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "rollout_reward": ("sum", "mean"),
-           "reward": ("discriminator", "oracle")}
+# What each setting may be. The command line and a run folder's config.json go through the same
+# checks (`check_config`). A number: (int or float, lowest, highest[, True: lowest excluded]);
+# the bounds keep every run finite (a step size of 1e308 would overflow theta) and its memory
+# and time sane. A word: one of CHOICES.
+LIMITS = {
+    "iters": (int, 1, 10**6), "n_directions": (int, 1, 1024), "top_k": (int, 1, 1024),
+    "step_size": (float, 0.0, 100.0, True), "noise": (float, 0.0, 100.0, True),
+    "disc_steps": (int, 0, 10**4), "disc_lr": (float, 0.0, 100.0, True),
+    "disc_l2": (float, 0.0, 100.0), "relative_noise": (float, 0.0, 10.0),
+    "rollout_steps": (int, 0, 10**5), "seed": (int, 0, 2**32 - 1),
+    "workers": (int, 0, 4 * (os.cpu_count() or 1)),
+    "demo_episodes": (int, 1, 10**4), "eval_episodes": (int, 1, 10**4),
+    "eval_every": (int, 0, 10**6), "curve_episodes": (int, 1, 1000), "bc_steps": (int, 0, 10**6),
+    "n_rays": (int, 1, 3600), "episode_seconds": (float, 0.0, 3600.0, True),
+    "vehicles": (int, 0, 1000),
+}
+CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "disc_features": tuple(DISCRIMINATOR_FEATURES),
+           "rollout_reward": ("sum", "mean"), "reward": ("discriminator", "oracle")}
+
+
+def _number_type(field):
+    """The command line's type for a numeric setting: its LIMITS, one-line errors."""
+    from highway import number_in
+    kind, low, high, *above = LIMITS[field]
+    return number_in(kind, low, high, above=bool(above))
+
+
+def _allowed(field):
+    return _number_type(field).allowed
+
+
+def check_config(config, source=None):
+    """ValueError naming the first setting of `config` that is not allowed (LIMITS, CHOICES,
+    K <= N, a highway that fits its traffic), as "--flag ..." or, with `source` (the file it
+    came from), as "source: field ..."."""
+    def name(field):
+        return f"--{field.replace('_', '-')}" if source is None else f"{source}: {field}"
+
+    for field in dataclasses.fields(Config):
+        value = getattr(config, field.name)
+        if field.name in CHOICES:
+            if not (isinstance(value, str) and value in CHOICES[field.name]):
+                raise ValueError(f"{name(field.name)} must be one of "
+                                 f"{', '.join(CHOICES[field.name])}; got {value!r}")
+            continue
+        kind, low, high, *above = LIMITS[field.name]
+        whole = isinstance(value, int) and not isinstance(value, bool)
+        number = whole or isinstance(value, float)
+        in_range = number and (low < value if above else low <= value) and value <= high
+        if not ((whole if kind is int else number) and in_range):
+            raise ValueError(f"{name(field.name)} must be {_allowed(field.name)}; got {value!r}")
+    if config.top_k > config.n_directions:
+        raise ValueError(f"{name('top_k')} must be at most n_directions ({config.n_directions});"
+                         f" got {config.top_k}")
+    make_highway(config)  # an impossible highway raises its own ValueError
 
 
 def env_config(config):
@@ -1473,43 +1630,70 @@ def plot_results(results, history, folder, curve=()):
 # results.json; every file written atomically
 # ---------------------------------------------------------------------------------------------
 
+# Most bytes of arrays a policy.npz or a state.npz may declare (checked before reading them).
+MAX_POLICY_BYTES = 2**26
+MAX_STATE_BYTES = 2**30
+
+
 def _write_text(path, text):
     write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
-def save_policy(path, policy, config):
-    """policy.npz: theta, mu, sigma and the run's config (as JSON text), written atomically."""
+def save_policy(path, policy, config, iteration):
+    """policy.npz: theta, mu, sigma, the iteration theta is from and the run's config (JSON)."""
     config_text = _json_array(dataclasses.asdict(config))
     write_atomic(path, lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
-                                          sigma=policy.sigma, config=config_text))
+                                          sigma=policy.sigma, config=config_text,
+                                          iteration=np.array(iteration, dtype=np.int64)))
 
 
 def load_policy(path):
-    """(LinearPolicy, config dict) from policy.npz; ValueError naming what is wrong."""
+    """(LinearPolicy, config dict, iteration) from policy.npz; ValueError naming what is wrong."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such policy file")
     try:
+        headers = npz_headers(path, MAX_POLICY_BYTES)
+        missing = [k for k in ("theta", "mu", "sigma", "config", "iteration") if k not in headers]
+        if missing:
+            raise ValueError(f"missing key(s) {missing}")
         with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in ("theta", "mu", "sigma", "config") if k not in f.files]
-            if missing:
-                raise ValueError(f"missing key(s) {missing}")
-            theta, mu, sigma = f["theta"], f["mu"], f["sigma"]
+            theta, mu, sigma, iteration = f["theta"], f["mu"], f["sigma"], f["iteration"]
             config = json.loads(f["config"].tobytes().decode("utf-8"))
-        return LinearPolicy(theta, mu, sigma), config
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such policy file") from None
+        if iteration.shape != () or iteration.dtype.kind not in "iu" or iteration < 0:
+            raise ValueError("iteration must be a whole number >= 0")
+        return LinearPolicy(theta, mu, sigma), config, int(iteration)
     except (zipfile.BadZipFile, OSError, EOFError, KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: not a valid policy file: {error}") from None
 
 
-def _read_config(folder):
+def read_config(folder):
+    """The Config in folder/config.json, held to exactly the command line's rules: every
+    setting there, none unknown, each of its type and in its range; ValueError naming any that
+    is not."""
     path = os.path.join(folder, "config.json")
+    if not os.path.exists(path):
+        raise ValueError(f"{folder}: no config.json; is this a run folder?")
+    if not os.path.isfile(path):
+        raise IsADirectoryError(errno.EISDIR, "is not a file", path)
+    with open(path, "rb") as f:
+        text = f.read()
     try:
-        with open(path) as f:
-            fields = json.load(f)
-        return Config(**fields)
-    except FileNotFoundError:
-        raise ValueError(f"{folder}: no config.json; is this a run folder?") from None
-    except (json.JSONDecodeError, TypeError) as error:
-        raise ValueError(f"{path}: not a valid run config: {error}") from None
+        fields = json.loads(text.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not valid JSON: {error}") from None
+    if not isinstance(fields, dict):
+        raise ValueError(f"{path}: must hold one JSON object of settings")
+    names = [field.name for field in dataclasses.fields(Config)]
+    missing = [name for name in names if name not in fields]
+    unknown = sorted(set(fields) - set(names))
+    if missing:
+        raise ValueError(f"{path}: missing setting(s) {missing}; a run folder keeps every "
+                         "setting, so nothing is guessed")
+    if unknown:
+        raise ValueError(f"{path}: unknown setting(s) {unknown}")
+    config = Config(**fields)
+    check_config(config, source=path)
+    return config
 
 
 # One row an iteration. speed, lane_changes and collision are means over that iteration's 2N
@@ -1522,13 +1706,20 @@ PROGRESS_COLUMNS = ("iteration", "d_expert", "d_policy", "reward_mean", "reward_
 CURVE_COLUMNS = PROGRESS_COLUMNS[-4:]
 
 
-def _progress_row(record, point):
+def _progress_row(record):
     info = record["info_mean"]
-    values = [point.get(k, record.get(k, info.get(k, ""))) for k in PROGRESS_COLUMNS]
+    values = [record.get(k, info.get(k, "")) for k in PROGRESS_COLUMNS]
     return ",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in values)
 
 
-def _progress_line(record, point, iters, elapsed, first):
+def _progress_text(history):
+    """progress.csv's whole text for a history (on a resume it is rewritten from the
+    checkpoint's, so a damaged or half-written file never carries over)."""
+    return "".join([",".join(PROGRESS_COLUMNS) + "\n"]
+                   + [_progress_row(record) + "\n" for record in history])
+
+
+def _progress_line(record, iters, elapsed, first):
     """One printed line per iteration; ``first`` is the iteration this session started at."""
     info = record["info_mean"]
     done = record["iteration"] + 1
@@ -1539,9 +1730,9 @@ def _progress_line(record, point, iters, elapsed, first):
             f"lane changes {info.get('lane_changes', float('nan')):4.1f}  "
             f"collisions {100 * info.get('collision', float('nan')):3.0f}%  "
             f"{elapsed:6.1f} s  ETA {eta:5.0f} s")
-    if point:
-        line += (f"  | θ_t: agreement {point['eval_agreement']:.2f}  speed "
-                 f"{point['eval_speed']:.1f}  lane changes {point['eval_lane_changes']:.1f}")
+    if "eval_agreement" in record:
+        line += (f"  | θ_t: agreement {record['eval_agreement']:.2f}  speed "
+                 f"{record['eval_speed']:.1f}  lane changes {record['eval_lane_changes']:.1f}")
     return line
 
 
@@ -1555,51 +1746,174 @@ def learning_curve_point(env, policy, expert, config):
             "eval_collisions": 100.0 * float(np.mean(m["collision"]))}
 
 
+def read_curve(history):
+    """The learning curve's points [{iteration, eval_agreement, ...}] in a history."""
+    return [{"iteration": record["iteration"] + 1, **{k: record[k] for k in CURVE_COLUMNS}}
+            for record in history if "eval_agreement" in record]
+
+
+def train_arguments(config, expert):
+    """`train`'s keyword arguments for a Config (all but env, demos, workers, callback, state)."""
+    return dict(iters=config.iters, n_directions=config.n_directions, top_k=config.top_k,
+                step_size=config.step_size, noise=config.noise, seed=config.seed,
+                disc_steps=config.disc_steps, disc_lr=config.disc_lr, disc_l2=config.disc_l2,
+                disc_loss=config.disc_loss, disc_features=config.disc_features,
+                rollout_reward=config.rollout_reward, relative_noise=config.relative_noise,
+                max_steps=config.rollout_steps or None,
+                oracle=expert_oracle(expert) if config.reward == "oracle" else None)
+
+
 def expert_oracle(expert):
     """The --reward oracle diagnostic: states (m, n) float64 → the expert's actions (m,)."""
     return lambda states: np.array([expert(s) for s in np.asarray(states, dtype=np.float32)],
                                    dtype=np.int64)
 
 
-def read_curve(folder):
-    """The learning curve from progress.csv: [{iteration, eval_agreement, ...}] (may be [])."""
-    import csv
-    try:
-        with open(os.path.join(folder, "progress.csv"), newline="") as f:
-            rows = list(csv.DictReader(f))
-    except OSError:
-        return []
-    curve = []
-    for row in rows:
-        if all(row.get(k) for k in CURVE_COLUMNS):
-            curve.append({"iteration": int(row["iteration"]) + 1,
-                          **{k: float(row[k]) for k in CURVE_COLUMNS}})
-    return curve
-
-
 # ---------------------------------------------------------------------------------------------
-# The experiment
+# The experiment: everything is checked first (`plan_new_run`, `plan_resume`), then written
 # ---------------------------------------------------------------------------------------------
 
-def _demonstrations(config, folder, demos_path, env):
-    """Load --demos PATH, or the run folder's demos.npz, or record new ones there."""
-    from expert import Expert, load, record, save
-    if demos_path is None and os.path.exists(os.path.join(folder, "demos.npz")):
-        demos_path = os.path.join(folder, "demos.npz")
+@dataclasses.dataclass
+class Run:
+    """A run `experiment` is about to start or continue, with every check already passed."""
+    config: Config
+    folder: str
+    demos: object        # expert.Demonstrations, or None: record them
+    state: object        # the TrainState to resume from, or None: a new run
+
+
+def _load_demos(path, config):
+    """Demonstrations from `path` for the experiment's highway (ValueError naming a mismatch)."""
+    from expert import load
+    return load(path, env=make_highway(config))
+
+
+def _check_folder(folder, *, writable):
+    """A run folder that exists and is a folder (and is writable), else an OSError naming it."""
+    if not os.path.exists(folder):
+        raise ValueError(f"{folder}: no such run folder")
+    if not os.path.isdir(folder):
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", folder)
+    if writable and not os.access(folder, os.W_OK):
+        raise PermissionError(errno.EACCES, "the run folder is read-only", folder)
+
+
+def plan_new_run(given, out, demos_path):
+    """A new run from the command line's settings; nothing is written yet."""
+    config = Config(**given)
+    check_config(config)
+    folder = out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.seed}")
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", folder)
+    if os.path.exists(os.path.join(folder, "state.npz")):
+        raise ValueError(f"{folder} already holds a run; use --resume {folder} or another --out")
+    demos = None
     if demos_path is not None:
-        demos = load(demos_path, env=env)
-        print(f"demonstrations: {len(demos)} episodes, {len(demos.actions)} pairs from {demos_path}")
-        return demos
+        if not os.path.isfile(demos_path):
+            raise ValueError(f"--demos {demos_path!r}: no such file")
+        demos = _load_demos(demos_path, config)
+    return Run(config, folder, demos, None)
+
+
+def plan_resume(folder, given, demos_path):
+    """A run to continue, checked whole before anything in its folder changes: its config,
+    its checkpoint, the demonstrations it trained on, and that the folder can be written."""
+    _check_folder(folder, writable=False)
+    config = read_config(folder)
+    # The run's hyperparameters are kept; only how long and on how many cores may change.
+    changed = sorted(set(given) - {"iters", "workers"})
+    if changed:
+        raise ValueError(f"--resume keeps the run's settings; cannot change {changed}")
+    config = dataclasses.replace(config, **given)
+    check_config(config)
+    state_path = os.path.join(folder, "state.npz")
+    if not os.path.isfile(state_path):
+        raise ValueError(f"{folder}: no state.npz, so nothing to resume (the run stopped before "
+                         f"its first iteration ended); start it again with --out")
+    state = load_state(state_path)
+    if state.iteration > config.iters:
+        raise ValueError(f"{folder} is at iteration {state.iteration}, past --iters "
+                         f"{config.iters}; give --iters {state.iteration} or more")
+    demos_file = os.path.join(folder, "demos.npz")
+    if not os.path.isfile(demos_file):
+        raise ValueError(f"{folder}: demos.npz, the demonstrations the run trained on, is "
+                         "missing; it cannot be resumed faithfully without them")
+    demos = _load_demos(demos_file, config)
+    if demos_path is not None:
+        other = _load_demos(demos_path, config) if os.path.isfile(demos_path) else None
+        if other is None or demos_digest(other) != demos_digest(demos):
+            raise ValueError(f"--demos {demos_path!r} are not the demonstrations {folder} "
+                             "trained on (its demos.npz); resume without --demos")
+    expected = dict(dataclasses.asdict(_check_hyperparameters(**{
+        k: v for k, v in train_arguments(config, None).items() if k not in ("iters", "oracle")})),
+        demos_sha256=demos_digest(demos))
+    differing = sorted(k for k in set(expected) | set(state.config)
+                       if expected.get(k) != state.config.get(k))
+    if differing:
+        raise ValueError(f"{folder}: state.npz comes from other settings than config.json "
+                         f"({differing} differ)")
+    progress = os.path.join(folder, "progress.csv")
+    if os.path.exists(progress) and not os.path.isfile(progress):
+        raise IsADirectoryError(errno.EISDIR, "is not a file", progress)
+    _check_folder(folder, writable=True)
+    return Run(config, folder, demos, state)
+
+
+def run_training(config, folder, demos, state=None):
+    """Train AILRS with a checkpoint and a progress line per iteration; returns (policy,
+    history, iteration reached, how training ended: "finished", "interrupted" or
+    "terminated")."""
+    from expert import Expert
+    from highway import Terminated
+    workers = config.workers or os.cpu_count() or 1
+    progress_path = os.path.join(folder, "progress.csv")
+    last = {"state": state}
+    first = 0 if state is None else state.iteration
     started = time.perf_counter()
-    demos = record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
-    save(os.path.join(folder, "demos.npz"), demos)
-    print(f"demonstrations: recorded {len(demos)} expert episodes, {len(demos.actions)} pairs, "
-          f"in {time.perf_counter() - started:.1f} s")
-    return demos
+    env = make_highway(config)
+    expert = Expert.for_env(env)
+
+    def checkpoint(snapshot, record):
+        t = snapshot.iteration
+        if config.eval_every and (t % config.eval_every == 0 or t == config.iters):
+            # Measurement only, added to the record (and so to the checkpoint's history).
+            record.update(learning_curve_point(env, snapshot.policy(), expert, config))
+        save_state(os.path.join(folder, "state.npz"), snapshot)
+        with open(progress_path, "a") as f:
+            f.write(_progress_row(record) + "\n")
+        last["state"] = snapshot
+        print(_progress_line(record, config.iters, time.perf_counter() - started, first),
+              flush=True)
+
+    ending = "finished"
+    try:
+        policy, history = train(highway_maker(config), demos, workers=workers,
+                                callback=checkpoint, state=state,
+                                **train_arguments(config, expert))
+    except KeyboardInterrupt as interrupt:
+        ending = "terminated" if isinstance(interrupt, Terminated) else "interrupted"
+        snapshot = last["state"]
+        if snapshot is None:  # stopped during the first iteration: the initial policy
+            policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
+            history = []
+        else:
+            policy, history = snapshot.policy(), snapshot.history
+        print(f"\n{ending} after {len(history)} of {config.iters} iterations; the checkpoint "
+              f"is {os.path.join(folder, 'state.npz')}; continue with: python ailrs.py "
+              f"--resume {folder}", flush=True)
+    except FloatingPointError as error:
+        done = 0 if last["state"] is None else last["state"].iteration
+        raise RuntimeError(
+            f"training stopped at iteration {done + 1}: {error}; the checkpoint of iteration "
+            f"{done} stays in {folder}; a smaller --step-size (now {config.step_size:g}), "
+            f"--noise ({config.noise:g}) or --disc-lr ({config.disc_lr:g}) should train") from None
+    save_policy(os.path.join(folder, "policy.npz"), policy, config, len(history))
+    return policy, history, len(history), ending
 
 
-def run_evaluation(config, folder, policy, demos, history):
-    """Fit BC, evaluate Expert, AILRS and BC, print and save the comparison."""
+def run_evaluation(config, folder, policy, demos, history, iteration):
+    """Fit BC, evaluate Expert, AILRS and BC, print and save the comparison (results.json
+    says which iteration AILRS's theta is from, and whether training had finished)."""
     from expert import Expert
     env = make_highway(config)
     expert = Expert.for_env(env)
@@ -1611,97 +1925,89 @@ def run_evaluation(config, folder, policy, demos, history):
         "ailrs": evaluate(env, policy, expert, config.eval_episodes),
         "bc": evaluate(env, bc_policy, expert, config.eval_episodes),
     }
-    results = summarize_results(per_policy)
+    results = {"iteration": iteration, "iters": config.iters,
+               "finished": iteration >= config.iters, "eval_episodes": config.eval_episodes,
+               "policies": summarize_results(per_policy)}
     print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy "
-          f"({time.perf_counter() - started:.1f} s), mean ± std over episodes\n")
-    print(format_results(results))
+          f"({time.perf_counter() - started:.1f} s), mean ± std over episodes; AILRS's θ "
+          f"after {iteration} of {config.iters} iterations"
+          + ("" if results["finished"] else " (training did not finish)") + "\n")
+    print(format_results(results["policies"]))
     _write_text(os.path.join(folder, "results.json"), json.dumps(results, indent=2) + "\n")
-    figures = plot_results(results, history, folder, read_curve(folder))
+    figures = plot_results(results["policies"], history, folder, read_curve(history))
     print(f"\nwrote {os.path.join(folder, 'results.json')}"
           + (f" and {', '.join(figures)}" if figures else ""))
     return results
 
 
-def run_training(config, folder, demos, state=None):
-    """Train AILRS with a checkpoint and a progress line per iteration; returns (policy,
-    history, interrupted)."""
-    workers = config.workers or os.cpu_count() or 1
-    progress_path = os.path.join(folder, "progress.csv")
-    if state is None:
-        _write_text(progress_path, ",".join(PROGRESS_COLUMNS) + "\n")
-    last = {"state": state}
-    first = 0 if state is None else state.iteration
-    started = time.perf_counter()
-    from expert import Expert
-    env = make_highway(config)
-    expert = Expert.for_env(env)
-
-    def checkpoint(snapshot, record):
-        t = snapshot.iteration
-        point = {}
-        if config.eval_every and (t % config.eval_every == 0 or t == config.iters):
-            point = learning_curve_point(env, snapshot.policy(), expert, config)
-        save_state(os.path.join(folder, "state.npz"), snapshot)
-        with open(progress_path, "a") as f:
-            f.write(_progress_row(record, point) + "\n")
-        last["state"] = snapshot
-        print(_progress_line(record, point, config.iters, time.perf_counter() - started, first),
-              flush=True)
-
+def experiment(run):
+    """The whole of `python ailrs.py` for a checked Run: demonstrations, AILRS, BC, evaluation.
+    Returns the exit code: 0, or 130 / 143 when Ctrl-C / SIGTERM stopped training."""
+    from expert import Expert, record, save
+    config, folder = run.config, run.folder
     try:
-        policy, history = train(
-            highway_maker(config), demos, iters=config.iters,
-            n_directions=config.n_directions, top_k=config.top_k, step_size=config.step_size,
-            noise=config.noise, seed=config.seed, workers=workers, disc_steps=config.disc_steps,
-            disc_lr=config.disc_lr, disc_l2=config.disc_l2, disc_loss=config.disc_loss,
-            rollout_reward=config.rollout_reward, callback=checkpoint, state=state,
-            oracle=expert_oracle(expert) if config.reward == "oracle" else None)
-        interrupted = False
-    except KeyboardInterrupt:
-        interrupted = True
-        snapshot = last["state"]
-        if snapshot is None:  # stopped during the first iteration: the initial policy
-            policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
-            history = []
-        else:
-            policy, history = snapshot.policy(), snapshot.history
-        done = 0 if snapshot is None else snapshot.iteration
-        print(f"\ninterrupted after {done} of {config.iters} iterations; the checkpoint is "
-              f"{os.path.join(folder, 'state.npz')}; continue with: python ailrs.py --resume "
-              f"{folder}", flush=True)
-    save_policy(os.path.join(folder, "policy.npz"), policy, config)
-    return policy, history, interrupted
-
-
-def experiment(config, folder, demos_path=None, resume=False):
-    """The whole of `python ailrs.py`: demonstrations, AILRS, BC, evaluation."""
-    os.makedirs(folder, exist_ok=True)
-    state = None
-    if resume:
-        state_path = os.path.join(folder, "state.npz")
-        if os.path.exists(state_path):
-            state = load_state(state_path)
+        os.makedirs(folder, exist_ok=True)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot create the run folder ({error.strerror})",
+                      folder) from None
+    _check_folder(folder, writable=True)
     _write_text(os.path.join(folder, "config.json"),
                 json.dumps(dataclasses.asdict(config), indent=2) + "\n")
     print(f"run folder {folder}")
+    demos = run.demos
+    if demos is None:
+        started = time.perf_counter()
+        env = make_highway(config)
+        demos = record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
+        print(f"demonstrations: recorded {len(demos)} expert episodes, {len(demos.actions)} "
+              f"pairs, in {time.perf_counter() - started:.1f} s")
+    else:
+        print(f"demonstrations: {len(demos)} episodes, {len(demos.actions)} pairs")
+    if run.state is None:   # the run keeps the demonstrations it trains on, to resume with them
+        save(os.path.join(folder, "demos.npz"), demos)
+    _write_text(os.path.join(folder, "progress.csv"),
+                _progress_text([] if run.state is None else run.state.history))
+    if run.state is not None:
+        print(f"resuming at iteration {run.state.iteration} of {config.iters}")
+    policy, history, iteration, ending = run_training(config, folder, demos, run.state)
+    run_evaluation(config, folder, policy, demos, history, iteration)
+    return {"finished": 0, "interrupted": 130, "terminated": 143}[ending]
+
+
+def evaluate_run(folder):
+    """--eval: the comparison again for a saved run (its policy.npz and demos.npz)."""
+    _check_folder(folder, writable=False)
+    config = read_config(folder)
+    policy, _, iteration = _policy_for(folder, config)
+    demos = _load_demos(os.path.join(folder, "demos.npz"), config)
+    history = []
+    if os.path.isfile(os.path.join(folder, "state.npz")):
+        history = load_state(os.path.join(folder, "state.npz")).history[:iteration]
+    _check_folder(folder, writable=True)
+    run_evaluation(config, folder, policy, demos, history, iteration)
+    return 0
+
+
+def _policy_for(folder, config):
+    """policy.npz of a run, checked to fit the run's highway."""
+    policy, policy_config, iteration = load_policy(os.path.join(folder, "policy.npz"))
     env = make_highway(config)
-    demos = _demonstrations(config, folder, demos_path, env)
-    if state is not None:
-        print(f"resuming at iteration {state.iteration} of {config.iters}")
-    policy, history, interrupted = run_training(config, folder, demos, state)
-    run_evaluation(config, folder, policy, demos, history)
-    return 130 if interrupted else 0
+    needed = (env.action_space.n, env.observation_space.shape[0])
+    if policy.theta.shape != needed:
+        raise ValueError(f"{folder}: policy.npz holds a theta of shape {policy.theta.shape}; "
+                         f"this run's highway needs {needed} ({needed[0]} actions, "
+                         f"n_rays + 6 = {needed[1]} inputs)")
+    return policy, policy_config, iteration
 
 
 def watch(folder, fps):
+    """--watch: the saved policy of a run drives one held-out episode in the terminal."""
     from highway import play
-    config = _read_config(folder)
-    policy, _ = load_policy(os.path.join(folder, "policy.npz"))
-    env = make_highway(config, render_mode="ansi")
-    if policy.n_features != env.observation_space.shape[0]:
-        raise ValueError(f"{folder}: the policy expects {policy.n_features} inputs, the env "
-                         f"gives {env.observation_space.shape[0]}")
-    play(env, policy.act, seed=EVAL_SEED_BASE, fps=fps, label="ailrs")
+    _check_folder(folder, writable=False)
+    config = read_config(folder)
+    policy, _, _ = _policy_for(folder, config)
+    play(make_highway(config, render_mode="ansi"), policy.act, seed=EVAL_SEED_BASE, fps=fps,
+         label="ailrs")
     return 0
 
 
@@ -1725,53 +2031,30 @@ def _config_docs():
 
 
 def _parser():
-    from highway import OneLineParser
+    from highway import OneLineParser, frames_per_second
     parser = OneLineParser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
                            "demonstrations, training, BC baseline, the paper's comparison.")
     defaults, docs = Config(), _config_docs()
     for field in dataclasses.fields(Config):
         default = getattr(defaults, field.name)
-        parser.add_argument("--" + field.name.replace("_", "-"), type=type(default),
-                            default=None, metavar=field.name.upper(),
-                            choices=CHOICES.get(field.name),
-                            help=f"{docs[field.name]} (default {default})")
+        words = field.name in CHOICES
+        parser.add_argument("--" + field.name.replace("_", "-"),
+                            type=str if words else _number_type(field.name),
+                            choices=CHOICES.get(field.name), default=None,
+                            metavar=field.name.upper(),
+                            help=f"{docs[field.name]} (default {default}"
+                            + ("" if words else f"; {_allowed(field.name)}") + ")")
     parser.add_argument("--demos", metavar="PATH", help="reuse these demonstrations (.npz)")
     parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<time>-seed<seed>)")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
     parser.add_argument("--eval", metavar="DIR", help="re-evaluate the saved policy in DIR")
     parser.add_argument("--watch", metavar="DIR", help="watch the saved policy in DIR drive")
-    parser.add_argument("--fps", type=float, default=8.0, help="frames a second for --watch")
+    parser.add_argument("--fps", type=frames_per_second, default=8.0,
+                        help="frames a second for --watch (0: no pause; else 0.1 to 1000)")
     return parser
 
 
-def _validate(config):
-    """ValueError naming the first bad setting."""
-    checks = [("iters", config.iters >= 1, ">= 1"), ("n_directions", config.n_directions >= 1, ">= 1"),
-              ("top_k", 1 <= config.top_k <= config.n_directions, "in [1, n_directions]"),
-              ("step_size", np.isfinite(config.step_size) and config.step_size > 0, "> 0"),
-              ("noise", np.isfinite(config.noise) and config.noise > 0, "> 0"),
-              ("disc_steps", config.disc_steps >= 0, ">= 0"),
-              ("disc_lr", np.isfinite(config.disc_lr) and config.disc_lr > 0, "> 0"),
-              ("disc_l2", np.isfinite(config.disc_l2) and config.disc_l2 >= 0, ">= 0"),
-              ("seed", config.seed >= 0, ">= 0"), ("workers", config.workers >= 0, ">= 0"),
-              ("demo_episodes", config.demo_episodes >= 1, ">= 1"),
-              ("eval_episodes", config.eval_episodes >= 1, ">= 1"),
-              ("bc_steps", config.bc_steps >= 0, ">= 0"), ("n_rays", config.n_rays >= 1, ">= 1"),
-              ("episode_seconds", np.isfinite(config.episode_seconds)
-               and config.episode_seconds > 0, "> 0"),
-              ("vehicles", config.vehicles >= 0, ">= 0"),
-              ("eval_every", config.eval_every >= 0, ">= 0"),
-              ("curve_episodes", config.curve_episodes >= 1, ">= 1")]
-    checks += [(name, getattr(config, name) in allowed, f"one of {', '.join(allowed)}")
-               for name, allowed in CHOICES.items()]
-    for name, ok, allowed in checks:
-        if not ok:
-            raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got "
-                             f"{getattr(config, name)}")
-    make_highway(config)  # an impossible highway raises its own ValueError
-
-
-def main(argv=None):
+def _main(argv):
     parser = _parser()
     args = parser.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
@@ -1780,41 +2063,28 @@ def main(argv=None):
     try:
         if len(modes) > 1:
             raise ValueError(f"use one of --resume, --eval, --watch, not {len(modes)}")
+        if modes and (given or args.out) and not args.resume:
+            raise ValueError(f"--{modes[0]} uses the run's own settings; give no others")
         if args.watch:
             return watch(args.watch, args.fps)
         if args.eval:
-            from expert import load
-            config = _read_config(args.eval)
-            policy, _ = load_policy(os.path.join(args.eval, "policy.npz"))
-            demos = load(os.path.join(args.eval, "demos.npz"), env=make_highway(config))
-            if policy.n_features != demos.observations.shape[1]:
-                raise ValueError(f"{args.eval}: policy and demonstrations disagree in size")
-            run_evaluation(config, args.eval, policy, demos, history=[])
-            return 0
+            return evaluate_run(args.eval)
         if args.resume:
-            config = _read_config(args.resume)
-            # The run's hyperparameters are kept; only how long and on how many cores may change.
-            changed = sorted(set(given) - {"iters", "workers"})
-            if changed:
-                raise ValueError(f"--resume keeps the run's settings; cannot change {changed}")
-            config = dataclasses.replace(config, **given)
-            folder = args.resume
+            run = plan_resume(args.resume, given, args.demos)
         else:
-            config = Config(**given)
-            folder = args.out or os.path.join(
-                "runs", time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.seed}")
-            if os.path.exists(os.path.join(folder, "state.npz")):
-                raise ValueError(f"{folder} already holds a run; use --resume {folder} or "
-                                 "another --out")
-        _validate(config)
-        if args.demos is not None and not os.path.isfile(args.demos):
-            raise ValueError(f"--demos {args.demos!r}: no such file")
-        return experiment(config, folder, demos_path=args.demos, resume=bool(args.resume))
+            run = plan_new_run(given, args.out, args.demos)
+        return experiment(run)
     except ValueError as error:
         parser.exit(2, f"ailrs.py: error: {error}\n")
-    except KeyboardInterrupt:  # outside training (which handles its own): stop quietly
-        print("\ninterrupted", file=sys.stderr)
-        return 130
+    except RuntimeError as error:   # training could not go on (see run_training)
+        parser.exit(1, f"ailrs.py: error: {error}\n")
+
+
+def main(argv=None):
+    """`python ailrs.py`; exit codes: 0 done, 1 the file system or training failed, 2 a bad
+    argument or file, 130 Ctrl-C, 143 SIGTERM (each with one line on stderr)."""
+    from highway import run_command_line
+    return run_command_line("ailrs.py", _main, argv)
 
 
 if __name__ == "__main__":

@@ -46,14 +46,16 @@ import json
 import math
 import os
 import time
+import zipfile
 
 import numpy as np
 
 # The atomic write of every file the project writes lives with the run folder, in ailrs.py's
 # plumbing (its top, Algorithm 1, needs numpy alone and imports nothing of ours at load).
-from ailrs import write_atomic
+from ailrs import npz_headers, write_atomic
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
-                     RIGHT, Highway, OneLineParser, play)
+                     RIGHT, SEED, SEED_MAX, Highway, OneLineParser, frames_per_second, number_in,
+                     play, run_command_line)
 
 VERSION = "0.1.0"
 DEMOS_FORMAT = "ailrs-demonstrations-v1"
@@ -390,47 +392,60 @@ def save(path, demos):
 
 
 _DTYPES = dict(observations="f", actions="iu", lengths="iu", seeds="iu", collided="b")
+_KIND_NAMES = {"f": "float", "iu": "int", "b": "bool"}
+
+# At most this many bytes of arrays in a demonstrations file (about 10 000 episodes of 40 s at
+# 360 rays), and this many episodes, checked from the .npy headers before any data is read.
+MAX_DEMO_BYTES = 2**30
+MAX_DEMO_EPISODES = 10**6
 
 
 def load(path, env=None):
     """Read demonstrations written by `save`; every problem raises ValueError naming it.
 
-    With ``env`` given, the observation size must match that env's.
+    The sizes and dtypes every array declares are checked against each other and against
+    MAX_DEMO_BYTES before its data is read (`ailrs.npz_headers`), so a small file that would
+    inflate to gigabytes is refused in milliseconds. With ``env`` given, the observation size
+    must match that env's.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"demonstrations file {path!r} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as f:
-            raw = {k: f[k] for k in f.files}
-    except Exception as e:  # not a zip, truncated, a member that needs pickle, ...
+        headers = npz_headers(path, MAX_DEMO_BYTES)
+    except Exception as e:  # not a zip, truncated, an object array, too big, ...
         raise ValueError(f"{path!r} is not a readable demonstrations .npz ({type(e).__name__}: "
                          f"{e})") from None
     required = ["meta", *_DTYPES, *(f"metric_{k}" for k in METRICS)]
-    missing = [k for k in required if k not in raw]
+    missing = [k for k in required if k not in headers]
     if missing:
         raise ValueError(f"{path!r} is missing keys {missing}")
+    shape, dtype = headers["meta"]
+    if shape != () or dtype.kind != "U":
+        raise ValueError(f"{path!r}: meta must be one JSON text; got {shape} {dtype}")
+    for key, kinds in _DTYPES.items():
+        if headers[key][1].kind not in kinds:
+            raise ValueError(f"{path!r}: {key} has dtype {headers[key][1]}, expected "
+                             f"{_KIND_NAMES[kinds]}")
     try:
-        meta = json.loads(str(raw.pop("meta")))
+        with np.load(path, allow_pickle=False) as f:   # a .npz reads each array when asked
+            meta = json.loads(str(f["meta"]))
+            lengths = _read_lengths(path, f, headers)
+            layout = meta.get("observation_layout", []) if isinstance(meta, dict) else []
+            _check_declared_shapes(path, headers, int(lengths.sum()), len(lengths), len(layout))
+            raw = {k: f[k] for k in required if k != "meta"}
     except json.JSONDecodeError:
         raise ValueError(f"{path!r}: metadata is not valid JSON") from None
+    except (OSError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path!r} is not a readable demonstrations .npz ({type(e).__name__}: "
+                         f"{e})") from None
     if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT:
         raise ValueError(f"{path!r}: not a {DEMOS_FORMAT} file (format "
                          f"{meta.get('format') if isinstance(meta, dict) else None!r})")
-    for key, kinds in _DTYPES.items():
-        if raw[key].dtype.kind not in kinds:
-            raise ValueError(f"{path!r}: {key} has dtype {raw[key].dtype}, expected "
-                             f"{'float' if kinds == 'f' else 'bool' if kinds == 'b' else 'int'}")
     if meta.get("digest") != _arrays_digest(raw):
         raise ValueError(f"{path!r}: arrays do not match their recorded SHA-256 digest "
                          "(the file is corrupted or was edited)")
-    obs, actions, lengths = raw["observations"], raw["actions"], raw["lengths"]
-    layout = meta.get("observation_layout", [])
-    if obs.ndim != 2 or obs.shape[1] != len(layout):
-        raise ValueError(f"{path!r}: observations have shape {obs.shape}, expected "
-                         f"(T, {len(layout)}) from the recorded layout")
-    if actions.shape != (len(obs),):
-        raise ValueError(f"{path!r}: actions have shape {actions.shape}, expected ({len(obs)},)")
+    obs, actions = raw["observations"], raw["actions"]
     if not np.all(np.isfinite(obs)):
         raise ValueError(f"{path!r}: observations contain NaN or inf")
     if obs.size and (obs.min() < 0.0 or obs.max() > 1.0):
@@ -438,24 +453,49 @@ def load(path, env=None):
                          f"(min {obs.min():g}, max {obs.max():g})")
     if actions.size and (actions.min() < 0 or actions.max() >= len(ACTION_NAMES)):
         raise ValueError(f"{path!r}: actions outside 0..{len(ACTION_NAMES) - 1}")
-    n_episodes = len(lengths)
-    if lengths.ndim != 1 or n_episodes == 0 or np.any(lengths < 1) or lengths.sum() != len(obs):
-        raise ValueError(f"{path!r}: episode lengths {lengths.tolist()[:5]}... do not add up to "
-                         f"the {len(obs)} observations (each must be >= 1)")
-    per_episode = ["seeds", "collided", *(f"metric_{k}" for k in METRICS)]
-    for key in per_episode:
-        if raw[key].shape != (n_episodes,):
-            raise ValueError(f"{path!r}: {key} has shape {raw[key].shape}, expected "
-                             f"({n_episodes},) (one per episode)")
     if env is not None and obs.shape[1] != env.observation_space.shape[0]:
-        raise ValueError(f"{path!r}: observations have {obs.shape[1]} values but the env in use "
-                         f"produces {env.observation_space.shape[0]} (n_rays + 6); record new "
-                         "demonstrations for this env")
+        recorded = meta.get("env_config", {}).get("n_rays", obs.shape[1] - 6)
+        wanted = env.config["n_rays"]
+        raise ValueError(f"{path!r}: observations have {obs.shape[1]} values (recorded with "
+                         f"n_rays={recorded}) but the env in use produces "
+                         f"{env.observation_space.shape[0]} (n_rays={wanted}); record them "
+                         f"with python expert.py --n-rays {wanted}, or use --n-rays {recorded}")
     return Demonstrations(
         observations=obs.astype(np.float32), actions=actions.astype(np.int64),
         lengths=lengths.astype(np.int64), seeds=raw["seeds"].astype(np.int64),
         collided=raw["collided"].astype(bool),
         metrics={k: raw[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta=meta)
+
+
+def _read_lengths(path, f, headers):
+    """The episode lengths, checked: (E,) with 1 <= E <= MAX_DEMO_EPISODES, each >= 1."""
+    shape = headers["lengths"][0]
+    if len(shape) != 1 or not 1 <= shape[0] <= MAX_DEMO_EPISODES:
+        raise ValueError(f"{path!r}: lengths must hold one entry per episode, 1 to "
+                         f"{MAX_DEMO_EPISODES}; got shape {shape}")
+    lengths = f["lengths"]
+    if np.any(lengths < 1):
+        raise ValueError(f"{path!r}: episode lengths {lengths.tolist()[:5]}... must each be >= 1")
+    return lengths
+
+
+def _check_declared_shapes(path, headers, steps, episodes, width):
+    """Every array's declared shape against the episode lengths and the recorded layout."""
+    expected = {"observations": (steps, width), "actions": (steps,)}
+    expected.update({key: (episodes,) for key in
+                     ("seeds", "collided", *(f"metric_{k}" for k in METRICS))})
+    observed = headers["observations"][0]
+    if len(observed) != 2 or observed[1] != width:
+        raise ValueError(f"{path!r}: observations have shape {observed}, expected "
+                         f"(T, {width}) from the recorded layout")
+    if observed[0] != steps:
+        raise ValueError(f"{path!r}: episode lengths do not add up to the {observed[0]} "
+                         f"observations (they sum to {steps})")
+    for key, shape in expected.items():
+        if headers[key][0] != shape:
+            what = "one per episode" if shape == (episodes,) else "one per observation"
+            raise ValueError(f"{path!r}: {key} have shape {headers[key][0]}, expected {shape} "
+                             f"({what})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -489,47 +529,49 @@ def format_table(rows):
 
 def main(argv=None):
     parser = OneLineParser(prog="expert.py", description="Record, watch or measure the expert.")
-    parser.add_argument("--episodes", type=int, default=20, help="episodes to record")
+    parser.add_argument("--episodes", type=number_in(int, 1, 10**4), default=20,
+                        help="episodes to record (1 to 10000)")
     parser.add_argument("--out", default="demos.npz", help="where to write the demonstrations")
-    parser.add_argument("--seed", type=int, default=0, help="episode i uses env seed SEED + i")
+    parser.add_argument("--seed", type=SEED, default=0,
+                        help=f"episode i uses env seed SEED + i (SEED from 0 to {SEED_MAX})")
+    parser.add_argument("--n-rays", type=number_in(int, 1, 3600), default=DEFAULTS["n_rays"],
+                        help=f"LIDAR rays of the highway (default {DEFAULTS['n_rays']}; "
+                        "python ailrs.py's experiment uses 16)")
     parser.add_argument("--watch", action="store_true", help="show the expert driving instead")
-    parser.add_argument("--fps", type=float, default=8.0, help="frames a second for --watch")
-    parser.add_argument("--compare", type=int, metavar="N",
+    parser.add_argument("--fps", type=frames_per_second, default=8.0,
+                        help="frames a second for --watch (0: no pause; else 0.1 to 1000)")
+    parser.add_argument("--compare", type=number_in(int, 1, 10**4), metavar="N",
                         help="measure expert, keep-lane and random over N episodes")
     args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
-    if args.compare is not None and args.compare < 1:
-        parser.error(f"--compare must be >= 1, got {args.compare}")
-    if args.fps < 0:
-        parser.error(f"--fps must be >= 0, got {args.fps}")
+    highway = dict(n_rays=args.n_rays)
 
     if args.watch:
-        env = Highway(render_mode="ansi")
+        env = Highway(render_mode="ansi", **highway)
         play(env, Expert.for_env(env), seed=args.seed, fps=args.fps, label="expert")
         return 0
 
     if args.compare is not None:
-        env = Highway()
+        env = Highway(**highway)
         rows = []
         for name, policy in (("expert", Expert.for_env(env)), ("keep lane", keep_lane),
                              ("random", RandomPolicy(args.seed))):
             demos = record(env, policy, args.compare, args.seed)
             rows.append((name, summarize(demos.metrics)))
         print(f"{args.compare} episodes each, env seeds {args.seed}..{args.seed + args.compare - 1}"
-              f", default highway ({env.config['episode_seconds']:g} s episodes)")
+              f", default highway ({env.config['episode_seconds']:g} s episodes"
+              + (f", {args.n_rays} rays)" if args.n_rays != DEFAULTS["n_rays"] else ")"))
         print(format_table(rows))
         return 0
 
+    if os.path.isdir(args.out):
+        parser.error(f"--out {args.out!r} is a folder; give a file name such as demos.npz")
+    if not args.out or args.out.endswith(os.sep):
+        parser.error(f"--out {args.out!r} must name a file, such as demos.npz")
     folder = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
         parser.error(f"cannot write --out {args.out!r}: folder {folder!r} is missing or "
                      "not writable")
-    if os.path.isdir(args.out):
-        parser.error(f"--out {args.out!r} is a folder; give a file name such as demos.npz")
-    env = Highway()
+    env = Highway(**highway)
     expert = Expert.for_env(env)
     start = time.perf_counter()
 
@@ -550,4 +592,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_command_line("expert.py", main))

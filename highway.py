@@ -72,6 +72,7 @@ Run ``python highway.py`` to watch a short drive in the terminal.
 import argparse
 import functools
 import math
+import signal
 import sys
 import time
 
@@ -1086,14 +1087,85 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+# One rule for the seeds of every command line: a whole number from 0 to SEED_MAX. (An episode
+# seed plus an episode index, or a training seed, then always fits numpy's int64.)
+SEED_MAX = 2**32 - 1
+
+
+def number_in(kind, low, high, *, above=False):
+    """An argparse type: a finite `kind` (int or float) from `low` (excluded if `above`) to
+    `high`; anything else is refused with a one-line message naming the allowed range."""
+    noun = "a whole number" if kind is int else "a number"
+    shown = (str if kind is int else "{:g}".format)
+    allowed = f"{noun} {'>' if above else '>='} {shown(low)} and <= {shown(high)}"
+
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
+        if not ((low < value if above else low <= value) and value <= high):   # NaN fails too
+            raise argparse.ArgumentTypeError(f"{text!r} is not {allowed}")
+        return value
+    parse.allowed = allowed
+    return parse
+
+
+SEED = number_in(int, 0, SEED_MAX)
+
+
+def frames_per_second(text):
+    """An argparse type for --fps: 0 (no pause between frames) or from 0.1 to 1000."""
+    value = number_in(float, 0.0, 1000.0)(text)
+    if 0.0 < value < 0.1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 0 (no pause) or from 0.1 to 1000")
+    return value
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt so that the same code cleans up."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def run_command_line(prog, main, argv=None):
+    """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
+    the file system: Ctrl-C exits with 130 and SIGTERM with 143, each with one line, and an
+    OSError (a path that is missing, read-only, a file where a folder should be, ...) exits
+    with 1 and one line naming the path and what is wrong with it."""
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return main(argv)
+    except Terminated:
+        print(f"\n{prog}: terminated", file=sys.stderr)
+        return 143
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted", file=sys.stderr)
+        return 130
+    except OSError as error:
+        print(f"{prog}: error: {describe_os_error(error)}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def describe_os_error(error):
+    """One line for an OSError: the path(s) it names, then what is wrong."""
+    where = " and ".join(repr(name) for name in (error.filename, error.filename2) if name)
+    what = error.strerror or str(error)
+    return f"{where}: {what}" if where else what
+
+
 def main(argv=None):
     parser = OneLineParser(prog="highway.py", description="Watch a short drive on the highway.")
-    parser.add_argument("--seconds", type=float, default=20.0, help="how long to drive")
-    parser.add_argument("--seed", type=int, default=0, help="episode seed")
-    parser.add_argument("--fps", type=float, default=8.0, help="frames a second (0: no pause)")
+    parser.add_argument("--seconds", type=number_in(float, 0.0, 3600.0, above=True),
+                        default=20.0, help="how long to drive (at most 3600)")
+    parser.add_argument("--seed", type=SEED, default=0, help=f"episode seed (0 to {SEED_MAX})")
+    parser.add_argument("--fps", type=frames_per_second, default=8.0,
+                        help="frames a second (0: no pause; else 0.1 to 1000)")
     args = parser.parse_args(argv)
-    if not (args.seconds > 0 and args.fps >= 0 and args.seed >= 0):
-        parser.error("--seconds must be > 0, --fps >= 0, --seed >= 0")
     env = Highway(render_mode="ansi", episode_seconds=args.seconds)
     info = play(env, simple_policy, seed=args.seed, fps=args.fps, label="simple policy")
     print(f"episode over: {'collision' if info['collision'] else 'time limit'}, "
@@ -1103,4 +1175,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_command_line("highway.py", main))

@@ -99,81 +99,77 @@ def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):
     return best
 
 
-# The settings compared by --sweep, each trained for the same number of iterations and evaluated
-# on the same held-out episodes; `demo_episodes` (default 20) sets the demonstrations recorded.
-# The sweeps were run on the highway's default 32 rays, before the experiment moved to 16.
-SWEEP_ENV = dict(n_rays=32)
+# --sweep NAME trains each setting of SWEEPS[NAME] (Config fields changed from the experiment's
+# defaults) at each seed, and evaluates theta_t every `every` iterations on held-out validation
+# episodes: env seeds VALIDATION_SEED_BASE + i, disjoint from the demonstrations', the final
+# evaluation's and the learning curve's, so settings are never chosen on the episodes the README
+# reports.
+VALIDATION_SEED_BASE = 2**31 + 3 * 10**6
 
 SWEEPS = {
-    "search": [
-        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05),
-        dict(n_directions=8, top_k=4, step_size=0.05, noise=0.05),
-        dict(n_directions=8, top_k=4, step_size=0.1, noise=0.1),
-        dict(n_directions=8, top_k=4, step_size=0.02, noise=0.03),
-        dict(n_directions=8, top_k=4, step_size=0.05, noise=0.05, disc_lr=0.1),
-        dict(n_directions=8, top_k=4, step_size=0.05, noise=0.05, disc_steps=50),
-    ],
-    "discriminator": [
-        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, demo_episodes=50),
-        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, disc_l2=0.01),
-        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, disc_l2=0.1),
-        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.02),
-        dict(n_directions=16, top_k=8, step_size=0.05, noise=0.05, disc_steps=50, disc_lr=0.2),
-        dict(n_directions=16, top_k=4, step_size=0.05, noise=0.05),
+    "climb": [
+        dict(),
+        dict(top_k=16, step_size=0.025),
+        dict(n_directions=32, top_k=32, step_size=0.025),
+        dict(n_directions=32, top_k=32, step_size=0.0125),
+        dict(n_directions=32, top_k=32, step_size=0.025, reward="oracle"),
+        dict(n_directions=32, top_k=32, step_size=0.025, disc_features="quadratic"),
+        dict(n_directions=32, top_k=32, step_size=0.025, relative_noise=0.1),
+        dict(n_directions=64, top_k=64, step_size=0.025, rollout_steps=40),
+        dict(n_directions=32, top_k=32, step_size=0.025, disc_steps=30),
+        dict(n_directions=48, top_k=48, step_size=0.025),
     ],
 }
 
 
 def _sweep_one(job):
-    """Train one setting with one seed; evaluate every `every` iterations."""
+    """Train one setting at one seed; evaluate theta_t every `every` iterations."""
     import ailrs
-    from expert import Expert, load
+    from expert import Expert, record
 
-    settings, seed, iters, every, demos_path, episodes = job
-    settings = {k: v for k, v in settings.items() if k != "demo_episodes"}
-    env = Highway(**SWEEP_ENV)
+    settings, seed, iters, every, episodes = job
+    config = ailrs.Config(**dict(settings, seed=seed, iters=iters))
+    env = ailrs.make_highway(config)
     expert = Expert.for_env(env)
-    demos = load(demos_path)
+    demos = record(env, expert, config.demo_episodes, ailrs.DEMO_SEED_BASE)
     curve = []
 
     def callback(state, record):
         if state.iteration % every == 0:
-            m = ailrs.evaluate(env, state.policy().act, expert, episodes)
-            curve.append((state.iteration, float(m["agreement"].mean()),
-                          float(m["speed"].mean()), 100.0 * float(m["collision"].mean())))
+            m = ailrs.evaluate(env, state.policy(), expert, episodes, VALIDATION_SEED_BASE)
+            curve.append((state.iteration, float(m["agreement"].mean()), float(m["speed"].mean()),
+                          float(m["lane_changes"].mean()), float(m["overtakes"].mean()),
+                          100.0 * float(m["collision"].mean())))
 
     start = time.perf_counter()
-    ailrs.train(lambda: Highway(**SWEEP_ENV), demos, iters=iters, seed=seed, callback=callback,
-                **settings)
-    return job[0], seed, curve, time.perf_counter() - start
+    ailrs.train(ailrs.highway_maker(config), demos, workers=1, callback=callback,
+                **ailrs.train_arguments(config, expert))
+    return settings, seed, curve, time.perf_counter() - start
 
 
 def sweep(name, iters, seeds, every, episodes, processes):
-    """Print agreement / speed / collisions per 100 along training for each setting of
-    SWEEPS[name]."""
+    """Print agreement / speed / lane changes / overtakes / collisions per 100 of theta_t along
+    training, for each setting of SWEEPS[name] at each seed (one process a run)."""
     import multiprocessing
-    import os
-    import tempfile
-
-    from expert import Expert, record, save
 
     import ailrs
+    from expert import Expert
 
-    env = Highway(**SWEEP_ENV)
-    folder = tempfile.mkdtemp()
-    paths = {}
-    for settings in SWEEPS[name]:
-        count = settings.get("demo_episodes", 20)
-        if count not in paths:
-            paths[count] = os.path.join(folder, f"demos{count}.npz")
-            save(paths[count], record(env, Expert.for_env(env), count, ailrs.DEMO_SEED_BASE))
-    jobs = [(settings, seed, iters, every, paths[settings.get("demo_episodes", 20)], episodes)
-            for settings in SWEEPS[name] for seed in range(seeds)]
-    print(f"{iters} iterations, seeds 0..{seeds - 1}, {episodes} held-out episodes at every "
-          f"{every}th iteration: agreement / speed km/h / collisions per 100 (one process a run)")
+    config = ailrs.Config()
+    env = ailrs.make_highway(config)
+    expert = Expert.for_env(env)
+    m = ailrs.evaluate(env, expert, expert, episodes, VALIDATION_SEED_BASE)
+    print(f"{iters} iterations, seeds {', '.join(map(str, seeds))}; {episodes} validation "
+          f"episodes at every {every}th iteration: agreement / speed km/h / lane changes / "
+          f"overtakes / collisions per 100. The expert there: {m['speed'].mean():.1f} km/h, "
+          f"{m['lane_changes'].mean():.2f} lane changes, {m['overtakes'].mean():.2f} overtakes, "
+          f"{100 * m['collision'].mean():.0f} collisions per 100", flush=True)
+    jobs = [(settings, seed, iters, every, episodes) for settings in SWEEPS[name]
+            for seed in seeds]
     with multiprocessing.Pool(processes) as pool:
         for settings, seed, curve, seconds in pool.imap(_sweep_one, jobs):
-            cells = "  ".join(f"{it}: {a:.2f}/{v:.0f}/{c:.0f}" for it, a, v, c in curve)
+            cells = "  ".join(f"{it}: {a:.2f}/{v:.0f}/{lc:.1f}/{ov:.1f}/{c:.0f}"
+                              for it, a, v, lc, ov, c in curve)
             print(f"{settings} seed {seed} ({seconds:.0f} s)  {cells}", flush=True)
 
 
@@ -215,16 +211,17 @@ def main(argv=None):
     parser.add_argument("--dagger", action="store_true",
                         help="DAgger: what on-policy agreement the linear class can reach")
     parser.add_argument("--iters", type=int, default=200, help="iterations a --sweep run")
-    parser.add_argument("--seeds", type=int, default=2, help="seeds a --sweep setting")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                        help="the training seeds of every --sweep setting")
     parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
     args = parser.parse_args(argv)
     if args.dagger:
         dagger()
         return 0
     if args.sweep:
-        if args.iters < 1 or args.seeds < 1 or args.processes < 1:
-            parser.exit(2, "tests/bench.py: --iters, --seeds and --processes must be >= 1\n")
-        sweep(args.sweep, args.iters, args.seeds, every=max(args.iters // 4, 1), episodes=10,
+        if args.iters < 1 or min(args.seeds) < 0 or args.processes < 1:
+            parser.exit(2, "tests/bench.py: --iters and --processes must be >= 1, --seeds >= 0\n")
+        sweep(args.sweep, args.iters, args.seeds, every=max(args.iters // 4, 1), episodes=20,
               processes=args.processes)
         return 0
     steps = 1000 if args.quick else args.steps

@@ -45,12 +45,14 @@ def test_run_folder_and_results(tiny_run):
     assert stdout.count("iter ") == 3 and "ETA" in stdout and "D(expert)" in stdout
     assert "Normalized number of lane changes" in stdout and "Rewards of lane changes" in stdout
     results = json.loads((folder / "results.json").read_text())
-    assert set(results) == {"expert", "ailrs", "bc"}
-    for name in results:
-        assert set(results[name]) == set(ailrs.RESULT_METRICS)
-        for metric in results[name].values():
+    assert (results["iteration"], results["iters"], results["finished"]) == (3, 3, True)
+    policies = results["policies"]
+    assert set(policies) == {"expert", "ailrs", "bc"}
+    for name in policies:
+        assert set(policies[name]) == set(ailrs.RESULT_METRICS)
+        for metric in policies[name].values():
             assert set(metric) == {"mean", "std"} and np.isfinite(metric["mean"])
-    assert results["expert"]["agreement"]["mean"] == 1.0
+    assert policies["expert"]["agreement"]["mean"] == 1.0
     lines = (folder / "progress.csv").read_text().splitlines()
     assert lines[0].startswith("iteration,") and len(lines) == 4
     config = json.loads((folder / "config.json").read_text())
@@ -110,6 +112,9 @@ def test_ctrl_c_keeps_the_checkpoint_and_resumes_identically(tmp_path):
     assert "Normalized number of lane changes" in stdout  # the table so far
     done = ailrs.load_state(folder / "state.npz").iteration
     assert done >= 3
+    results = json.loads((folder / "results.json").read_text())
+    assert results["iteration"] == done and not results["finished"]
+    assert f"after {done} of 2000 iterations (training did not finish)" in stdout
     r = run("--resume", str(folder), "--iters", str(done + 1))
     assert r.returncode == 0, r.stderr
     straight = tmp_path / "straight"
@@ -134,20 +139,6 @@ def test_reuse_demonstrations(tiny_run, tmp_path):
             "--demos", str(folder / "demos.npz"), *TINY)
     assert r.returncode == 0, r.stderr
     assert "demonstrations: 2 episodes" in r.stdout
-
-
-@pytest.mark.parametrize("args,match", [
-    (["--iters", "0"], "--iters"), (["--iters", "-3"], "--iters"),
-    (["--n-directions", "2", "--top-k", "3"], "--top-k"),
-    (["--step-size", "0"], "--step-size"), (["--step-size", "nan"], "--step-size"),
-    (["--noise", "-0.1"], "--noise"), (["--demos", "/no/such/file.npz"], "no such file"),
-    (["--iters", "ten"], "invalid int"), (["--resume", "/no/such/run"], "config.json"),
-    (["--eval", "/no/such/run"], "config.json"), (["--n-rays", "0"], "--n-rays"),
-])
-def test_bad_arguments_exit_2_with_one_line(args, match):
-    r = run(*args)
-    assert r.returncode == 2, r.stdout
-    assert len(r.stderr.strip().splitlines()) == 1 and match in r.stderr, r.stderr
 
 
 def test_mismatched_demonstrations(tmp_path):
@@ -185,9 +176,9 @@ def test_help_names_every_paper_symbol():
 def test_figures_with_matplotlib(tiny_run, tmp_path):
     pytest.importorskip("matplotlib")
     folder, _ = tiny_run
-    results = json.loads((folder / "results.json").read_text())
+    results = json.loads((folder / "results.json").read_text())["policies"]
     history = ailrs.load_state(folder / "state.npz").history
-    written = ailrs.plot_results(results, history, str(tmp_path))
+    written = ailrs.plot_results(results, history, str(tmp_path), ailrs.read_curve(history))
     assert written == ["lane_changes.png", "lane_change_reward.png", "learning_curve.png"]
     for name in written:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

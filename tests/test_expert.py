@@ -186,7 +186,7 @@ def test_round_trip(demos, tmp_path):
     for k in METRICS:
         np.testing.assert_array_equal(back.metrics[k], demos.metrics[k])
     assert back.meta["format"] == DEMOS_FORMAT and "digest" in back.meta
-    assert not list(tmp_path.glob(".tmp-*"))  # no temp file left behind
+    assert not list(tmp_path.glob(".*.tmp-*"))  # no temp file left behind
 
 
 def write_raw(path, arrays, meta, fix_digest=True):
@@ -331,7 +331,7 @@ def test_cli_records_with_progress(tmp_path):
 @pytest.mark.parametrize("args,match", [
     (["--episodes", "0"], "--episodes"), (["--episodes", "-2"], "--episodes"),
     (["--out", "/nonexistent-dir/x.npz"], "cannot write"), (["--seed", "-1"], "--seed"),
-    (["--episodes", "two"], "invalid int"),
+    (["--episodes", "two"], "not a whole number"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(args, match):
     r = run_cli(*args)
@@ -341,7 +341,7 @@ def test_cli_bad_arguments_exit_2_with_one_line(args, match):
 
 def test_cli_out_is_a_folder(tmp_path):
     r = run_cli("--episodes", "1", "--out", str(tmp_path))
-    assert r.returncode == 2 and "folder" in r.stderr
+    assert r.returncode == 2 and "is a folder; give a file name" in r.stderr
 
 
 def test_cli_watch():

@@ -1,0 +1,430 @@
+"""Every bad input and fault ends in one clear line and the right exit code, never a traceback,
+and nothing is silently wrong. Each command-line case runs as a subprocess.
+
+Exit codes: 0 done, 1 the file system (or training) failed, 2 a bad argument or file, 130
+Ctrl-C, 143 SIGTERM.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ailrs
+import expert
+from expert import Expert, record, save
+from highway import Highway
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-episodes", "2",
+        "--episode-seconds", "4", "--vehicles", "6", "--n-rays", "8", "--bc-steps", "50",
+        "--eval-every", "1", "--curve-episodes", "1"]
+TINY_HIGHWAY = dict(n_rays=8, episode_seconds=4.0, vehicles=6)
+BIG = "18446744073709551616"
+
+
+def run(script, *args, cwd=ROOT, timeout=120):
+    """Run one of the project's command lines in a subprocess."""
+    return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def read_only():
+    """make(folder) makes a folder read-only, even for root (as CI runs): by the immutable
+    attribute for root, by its mode for anyone else; undone after the test."""
+    made = []
+
+    def make(folder):
+        if os.geteuid() != 0:
+            os.chmod(folder, 0o555)
+        elif shutil.which("chattr") is None or subprocess.run(
+                ["chattr", "+i", str(folder)], capture_output=True).returncode != 0:
+            pytest.skip("root, and this file system cannot make a folder immutable")
+        made.append(folder)
+        return folder
+
+    yield make
+    for folder in made:
+        if os.geteuid() == 0:
+            subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+        os.chmod(folder, 0o755)
+
+
+def assert_one_line(r, code, *words):
+    assert "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == code, (r.returncode, r.stderr)
+    assert len(lines) == 1, r.stderr
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+
+
+def snapshot(folder):
+    """{name: (bytes, mtime)} of every file in a folder, to show that nothing changed."""
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())
+            if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A finished 2-iteration run folder; cases copy it before changing anything."""
+    folder = tmp_path_factory.mktemp("runs") / "done"
+    r = run("ailrs.py", "--iters", 2, "--workers", 1, "--out", folder, *TINY)
+    assert r.returncode == 0, r.stderr
+    return folder
+
+
+@pytest.fixture
+def run_copy(finished_run, tmp_path):
+    folder = tmp_path / "run"
+    shutil.copytree(finished_run, folder)
+    return folder
+
+
+def edit_config(folder, **changes):
+    path = folder / "config.json"
+    config = json.loads(path.read_text())
+    for key, value in changes.items():
+        if value is KeyError:
+            del config[key]
+        else:
+            config[key] = value
+    path.write_text(json.dumps(config))
+
+
+# ------------------------------------------------------------------ bad flags: exit 2, one line
+@pytest.mark.parametrize("script, args, words", [
+    ("ailrs.py", ["--iters", "0"], ["--iters", ">= 1"]),
+    ("ailrs.py", ["--iters", "ten"], ["--iters", "not a whole number"]),
+    ("ailrs.py", ["--iters", "10000000"], ["--iters", "<= 1000000"]),
+    ("ailrs.py", ["--step-size", "1e308"], ["--step-size", "<= 100"]),
+    ("ailrs.py", ["--step-size", "nan"], ["--step-size"]),
+    ("ailrs.py", ["--step-size", "0"], ["--step-size", "> 0"]),
+    ("ailrs.py", ["--noise", "1e308"], ["--noise", "<= 100"]),
+    ("ailrs.py", ["--noise", "-0.1"], ["--noise"]),
+    ("ailrs.py", ["--disc-lr", "inf"], ["--disc-lr"]),
+    ("ailrs.py", ["--disc-l2", "1e300"], ["--disc-l2"]),
+    ("ailrs.py", ["--n-directions", "2", "--top-k", "3"], ["--top-k", "at most n_directions"]),
+    ("ailrs.py", ["--n-directions", "100000"], ["--n-directions"]),
+    ("ailrs.py", ["--n-rays", "0"], ["--n-rays"]),
+    ("ailrs.py", ["--episode-seconds", "inf"], ["--episode-seconds"]),
+    ("ailrs.py", ["--vehicles", "900"], ["vehicles=900 do not fit"]),
+    ("ailrs.py", ["--seed", BIG], ["--seed", "<= 4294967295"]),
+    ("ailrs.py", ["--seed", "-1"], ["--seed"]),
+    ("ailrs.py", ["--workers", "1000"], ["--workers"]),
+    ("ailrs.py", ["--disc-loss", "xx"], ["--disc-loss", "invalid choice"]),
+    ("ailrs.py", ["--demos", "/no/such/file.npz"], ["no such file"]),
+    ("ailrs.py", ["--resume", "/no/such/run"], ["no such run folder"]),
+    ("ailrs.py", ["--eval", "/no/such/run"], ["no such run folder"]),
+    ("ailrs.py", ["--eval", "a", "--watch", "b"], ["one of --resume, --eval, --watch"]),
+    ("ailrs.py", ["--watch", "x", "--fps", "nan"], ["--fps"]),
+    ("ailrs.py", ["--watch", "x", "--fps", "1e-300"], ["--fps"]),
+    ("ailrs.py", ["--watch", "x", "--fps", "1e-9"], ["--fps"]),
+    ("expert.py", ["--seed", BIG], ["--seed", "<= 4294967295"]),
+    ("expert.py", ["--out", ""], ["--out", "must name a file"]),
+    ("expert.py", ["--episodes", "0"], ["--episodes"]),
+    ("expert.py", ["--watch", "--fps", "nan"], ["--fps"]),
+    ("expert.py", ["--watch", "--fps", "1e-9"], ["--fps"]),
+    ("expert.py", ["--n-rays", "0"], ["--n-rays"]),
+    ("highway.py", ["--seconds", "inf"], ["--seconds", "<= 3600"]),
+    ("highway.py", ["--seconds", "-1"], ["--seconds"]),
+    ("highway.py", ["--fps", "nan"], ["--fps"]),
+    ("highway.py", ["--fps", "1e-300"], ["--fps"]),
+    ("highway.py", ["--fps", "1e-9"], ["--fps"]),
+    ("highway.py", ["--seed", BIG], ["--seed"]),
+])
+def test_bad_flags_exit_2_with_one_line(script, args, words):
+    assert_one_line(run(script, *args), 2, *words)
+
+
+# ------------------------------------------------------------------ the file system: exit 1
+def test_out_at_a_file_or_under_one(tmp_path):
+    file = tmp_path / "a-file"
+    file.write_text("x")
+    assert_one_line(run("ailrs.py", "--out", file, *TINY), 1, str(file), "not a run folder")
+    assert_one_line(run("ailrs.py", "--out", file / "run", *TINY), 1, "Not a directory")
+
+
+@pytest.mark.parametrize("mode", ["--eval", "--resume", "--watch"])
+def test_a_file_given_as_a_run_folder(tmp_path, mode):
+    file = tmp_path / "a-file"
+    file.write_text("x")
+    assert_one_line(run("ailrs.py", mode, file), 1, str(file), "not a run folder")
+
+
+def test_read_only_out_folder_and_working_folder(tmp_path, read_only):
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    read_only(folder)
+    assert_one_line(run("ailrs.py", "--out", folder, *TINY), 1, str(folder), "read-only")
+    r = run("ailrs.py", *TINY, cwd=folder)   # the default run folder, runs/<time>-seed0
+    assert_one_line(r, 1, "'runs/")
+    assert list(folder.iterdir()) == []
+
+
+@pytest.mark.parametrize("mode", ["--eval", "--resume"])
+def test_read_only_run_folder(run_copy, read_only, mode):
+    before = snapshot(read_only(run_copy))
+    args = [mode, run_copy] + (["--iters", 3] if mode == "--resume" else [])
+    assert_one_line(run("ailrs.py", *args), 1, str(run_copy), "read-only")
+    assert snapshot(run_copy) == before
+
+
+def test_expert_out_in_a_missing_folder():
+    assert_one_line(run("expert.py", "--out", "/nonexistent-dir/x.npz"), 2, "cannot write")
+
+
+# ------------------------------------------------------------------ a run folder edited by hand
+@pytest.mark.parametrize("changes, words", [
+    (dict(iters="2"), ["config.json: iters", "whole number"]),
+    (dict(n_rays="16"), ["config.json: n_rays"]),
+    (dict(noise=None), ["config.json: noise"]),
+    (dict(eval_episodes=0), ["config.json: eval_episodes", ">= 1"]),
+    (dict(disc_loss="hinge"), ["config.json: disc_loss", "one of"]),
+    (dict(iters=True), ["config.json: iters"]),
+    (dict(vehicles=KeyError, seed=KeyError), ["missing setting(s) ['seed', 'vehicles']"]),
+    (dict(colour="blue"), ["unknown setting(s) ['colour']"]),
+])
+@pytest.mark.parametrize("mode", ["--eval", "--resume", "--watch"])
+def test_config_json_is_checked_like_the_command_line(run_copy, changes, words, mode):
+    edit_config(run_copy, **changes)
+    before = snapshot(run_copy)
+    assert_one_line(run("ailrs.py", mode, run_copy, "--fps", 0) if mode == "--watch"
+                    else run("ailrs.py", mode, run_copy), 2, *words)
+    assert snapshot(run_copy) == before
+
+
+def test_config_json_that_is_not_json(run_copy):
+    (run_copy / "config.json").write_text("{iters: 2")
+    assert_one_line(run("ailrs.py", "--eval", run_copy), 2, "not valid JSON")
+
+
+def test_progress_csv_that_is_not_a_file(run_copy):
+    (run_copy / "progress.csv").unlink()
+    (run_copy / "progress.csv").mkdir()
+    before = snapshot(run_copy)
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 1, "progress.csv",
+                    "is not a file")
+    assert snapshot(run_copy) == before
+
+
+def test_resume_before_the_run_end_changes_nothing(run_copy):
+    before = snapshot(run_copy)
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 1), 2,
+                    "at iteration 2, past --iters 1")
+    assert snapshot(run_copy) == before
+    assert run("ailrs.py", "--resume", run_copy).returncode == 0   # config.json still good
+
+
+def test_resume_without_a_checkpoint_refuses(run_copy):
+    (run_copy / "state.npz").unlink()
+    before = snapshot(run_copy)
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "no state.npz")
+    assert snapshot(run_copy) == before
+
+
+def test_resume_without_its_demonstrations_refuses(run_copy):
+    (run_copy / "demos.npz").unlink()
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "demos.npz",
+                    "missing")
+
+
+def test_resume_with_other_demonstrations_refuses(run_copy, tmp_path):
+    env = Highway(**TINY_HIGHWAY)
+    other = tmp_path / "other.npz"
+    save(other, record(env, Expert.for_env(env), 2, 123))
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3, "--demos", other), 2,
+                    "are not the demonstrations")
+
+
+def test_resume_with_a_changed_setting_refuses(run_copy):
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--noise", 0.1), 2,
+                    "cannot change ['noise']")
+
+
+def test_eval_and_watch_take_no_other_settings(run_copy):
+    assert_one_line(run("ailrs.py", "--eval", run_copy, "--iters", 5), 2, "give no others")
+
+
+def test_a_checkpoint_from_other_settings_refuses(run_copy, tmp_path):
+    other = tmp_path / "other"
+    r = run("ailrs.py", "--iters", 1, "--workers", 1, "--out", other, *TINY, "--noise", 0.2)
+    assert r.returncode == 0, r.stderr
+    shutil.copy(other / "state.npz", run_copy / "state.npz")
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "other settings",
+                    "noise")
+
+
+def test_damaged_checkpoint_and_policy(run_copy):
+    data = (run_copy / "state.npz").read_bytes()
+    (run_copy / "state.npz").write_bytes(data[: len(data) // 2])
+    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "not a valid")
+    (run_copy / "policy.npz").write_bytes(b"PK\x03\x04 not really")
+    assert_one_line(run("ailrs.py", "--eval", run_copy), 2, "not a valid policy file")
+    (run_copy / "policy.npz").unlink()
+    assert_one_line(run("ailrs.py", "--watch", run_copy, "--fps", 0), 2, "no such policy file")
+
+
+def test_a_policy_that_does_not_fit_the_highway(run_copy):
+    with np.load(run_copy / "policy.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["theta"] = arrays["theta"][:3]          # 3 actions instead of 5
+    np.savez(run_copy / "policy.npz", **arrays)
+    before = snapshot(run_copy)
+    for args in (["--eval", run_copy], ["--watch", run_copy, "--fps", 0]):
+        assert_one_line(run("ailrs.py", *args), 2, "shape (3, 14)", "needs (5, 14)")
+    assert snapshot(run_copy) == before
+
+
+def test_resume_rewrites_a_damaged_progress_file(run_copy):
+    with open(run_copy / "progress.csv", "a") as f:
+        f.write("2,0.5,0.4,garbage-without-a-newline")
+    r = run("ailrs.py", "--resume", run_copy, "--iters", 3)
+    assert r.returncode == 0, r.stderr
+    lines = (run_copy / "progress.csv").read_text().splitlines()
+    assert len(lines) == 4 and [line.split(",")[0] for line in lines[1:]] == ["0", "1", "2"]
+    assert all(len(line.split(",")) == len(ailrs.PROGRESS_COLUMNS) for line in lines)
+
+
+# ------------------------------------------------------------------ signals
+def start(script, *args, cwd=ROOT):
+    return subprocess.Popen([sys.executable, str(ROOT / script), *map(str, args)], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(predicate, seconds=60):
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.parametrize("script, args", [("highway.py", ["--seconds", "600", "--fps", "20"]),
+                                          ("expert.py", ["--watch", "--fps", "20"])])
+def test_ctrl_c_while_watching_is_one_line(script, args):
+    proc = start(script, *args)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "Traceback" not in stderr
+    assert stderr.strip().splitlines() == [f"{script}: interrupted"]
+
+
+def test_sigterm_during_training_keeps_the_checkpoint(tmp_path):
+    folder = tmp_path / "terminated"
+    proc = start("ailrs.py", "--iters", 2000, "--workers", 2, "--out", folder, *TINY)
+    progress = folder / "progress.csv"
+    assert wait_for(lambda: progress.exists() and len(progress.read_text().splitlines()) >= 4)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 143, stderr
+    assert stderr == "" and "terminated after" in stdout and "--resume" in stdout
+    done = ailrs.load_state(folder / "state.npz").iteration
+    results = json.loads((folder / "results.json").read_text())
+    assert results["iteration"] == done and not results["finished"]
+    # and the run resumes from it, bit for bit
+    r = run("ailrs.py", "--resume", folder, "--iters", done + 1)
+    assert r.returncode == 0, r.stderr
+    straight = tmp_path / "straight"
+    assert run("ailrs.py", "--iters", done + 1, "--workers", 1, "--out", straight,
+               *TINY).returncode == 0
+    for key in ("theta", "mu", "sigma"):
+        np.testing.assert_array_equal(np.load(folder / "policy.npz")[key],
+                                      np.load(straight / "policy.npz")[key])
+
+
+# ------------------------------------------------------------------ demonstrations
+def test_a_demos_run_resumes_with_exactly_its_demonstrations(tmp_path):
+    demos = tmp_path / "demos.npz"
+    r = run("expert.py", "--episodes", 2, "--n-rays", 8, "--out", demos, "--seed", 7)
+    assert r.returncode == 0, r.stderr
+    common = ["--demos", demos, "--workers", 1, *TINY]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert run("ailrs.py", "--iters", 3, "--out", whole, *common).returncode == 0
+    assert run("ailrs.py", "--iters", 1, "--out", part, *common).returncode == 0
+    demos.unlink()                                   # the run folder keeps its own copy
+    r = run("ailrs.py", "--resume", part, "--iters", 3)
+    assert r.returncode == 0, r.stderr
+    for key in ("theta", "mu", "sigma"):
+        np.testing.assert_array_equal(np.load(part / "policy.npz")[key],
+                                      np.load(whole / "policy.npz")[key])
+    assert run("ailrs.py", "--eval", part).returncode == 0
+
+
+def test_demonstrations_recorded_for_another_sensor_say_which_flag_fixes_it(tmp_path):
+    demos = tmp_path / "demos.npz"
+    assert run("expert.py", "--episodes", 1, "--out", demos).returncode == 0   # 32 rays
+    r = run("ailrs.py", "--demos", demos, "--out", tmp_path / "x", *TINY)
+    assert_one_line(r, 2, "n_rays=32", "n_rays=8", "--n-rays 8", "--n-rays 32")
+
+
+@pytest.mark.filterwarnings("ignore:Duplicate name")   # the second copy is the point
+def test_a_demonstrations_bomb_is_refused_before_it_inflates(tmp_path, monkeypatch):
+    # A valid demonstrations file whose observations declare 64 MiB: with the limit lowered to
+    # 16 MiB it must be refused from the headers, reading (almost) nothing.
+    env = Highway(**TINY_HIGHWAY)
+    demos = record(env, Expert.for_env(env), 1, 0)
+    path = tmp_path / "bomb.npz"
+    save(path, demos)
+    steps = 2**20
+    with zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as archive:
+        with archive.open("observations.npy", "w", force_zip64=True) as f:   # a second copy
+            header = {"descr": "<f4", "fortran_order": False, "shape": (steps, 16)}
+            np.lib.format.write_array_header_2_0(f, header)
+            chunk = bytes(2**20)
+            for _ in range(steps * 16 * 4 // len(chunk)):
+                f.write(chunk)
+    assert path.stat().st_size < 2**20
+    monkeypatch.setattr(expert, "MAX_DEMO_BYTES", 2**24)
+    tracemalloc.start()
+    started = time.perf_counter()
+    with pytest.raises(ValueError, match="not a readable"):
+        expert.load(path)
+    seconds = time.perf_counter() - started
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert seconds < 1.0 and peak < 2**23, (seconds, peak)
+
+
+@pytest.mark.filterwarnings("ignore:Duplicate name")
+def test_a_lying_header_is_refused(tmp_path):
+    env = Highway(**TINY_HIGHWAY)
+    path = tmp_path / "liar.npz"
+    save(path, record(env, Expert.for_env(env), 1, 0))
+    with zipfile.ZipFile(path, "a") as archive:
+        with archive.open("actions.npy", "w") as f:
+            np.lib.format.write_array_header_1_0(
+                f, {"descr": "<i8", "fortran_order": False, "shape": (10**9,)})
+            f.write(bytes(80))
+    with pytest.raises(ValueError, match="declares"):
+        expert.load(path)
+
+
+# ------------------------------------------------------------------ files
+def test_atomic_writes_honour_the_umask_and_clean_up_after_a_kill(tmp_path):
+    target = tmp_path / "file.json"
+    stale = tmp_path / ".file.json.tmp-killed"
+    stale.write_text("left by a SIGKILL")
+    other = tmp_path / ".other.json.tmp-x"           # another file's: not ours to remove
+    other.write_text("x")
+    old = os.umask(0o027)
+    try:
+        ailrs.write_atomic(target, lambda f: f.write(b"{}"))
+    finally:
+        os.umask(old)
+    assert target.read_bytes() == b"{}"
+    assert (target.stat().st_mode & 0o777) == 0o640
+    assert not stale.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.json.tmp-x", "file.json"]
