@@ -42,9 +42,7 @@ class Hyperparameters:
     disc_lr: float                # their step size
     disc_l2: float                # L2 weight on D's weights
     disc_loss: str                # "ls", the paper's least squares; "ce", GAIL's cross-entropy
-    disc_features: str            # D's inputs: "linear", the normalised state, or "quadratic"
     rollout_reward: str           # a rollout's reward: "sum" over its steps, or the "mean"
-    relative_noise: float         # 0, or the least size of nu delta relative to theta
     seed: int                     # the seed every random draw derives from
     max_steps: "int | None"       # cap on a training rollout's length (None: the env's)
 
@@ -54,8 +52,7 @@ def initialize(n_actions, n_features, hp):
     (D = 1/2 everywhere), and the run's one random generator."""
     theta = np.zeros((n_actions, n_features))
     stat = RunningStat(n_features)          # empty: mu_0 = 0, Sigma_0 = I (see mu_sigma)
-    disc = Discriminator(n_actions, n_features, l2=hp.disc_l2, loss=hp.disc_loss,
-                         features=hp.disc_features)
+    disc = Discriminator(n_actions, n_features, l2=hp.disc_l2, loss=hp.disc_loss)
     return theta, stat, disc, np.random.default_rng(hp.seed)
 
 
@@ -79,15 +76,13 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
         # (common random numbers), so r+ - r- measures the direction, not the luck of two
         # different episodes. ARS gives every rollout its own episode.
         env_seeds = rng.integers(0, 2**31 - 1, size=hp.n_directions)
-        # EXPERIMENTAL: nu_t = max(nu, relative_noise ||theta_t|| / sqrt(p n)).
-        nu = max(hp.noise, hp.relative_noise * float(np.linalg.norm(theta)) / np.sqrt(theta.size))
 
         # "Collect 2N rollouts and their corresponding rewards using the 2N policies
         #  pi_{t,+-delta_i}(s) = (theta_t +- nu delta_i) diag(Sigma_t)^-1/2 (s - mu_t)",
         #  in the order +delta_1, -delta_1, +delta_2, ...
         thetas, seeds = [], []
         for i in range(hp.n_directions):
-            thetas += [theta + nu * deltas[i], theta - nu * deltas[i]]
+            thetas += [theta + hp.noise * deltas[i], theta - hp.noise * deltas[i]]
             seeds += [int(env_seeds[i]), int(env_seeds[i])]
         rollouts = collect(thetas, mu, sigma, seeds)   # PLUMBING: here, or in worker processes
         policy_obs = np.concatenate([r.observations for r in rollouts])
@@ -349,14 +344,6 @@ def cross_entropy_loss(z_exp, z_pol):
 DISCRIMINATOR_LOSSES = {"ls": least_squares_loss, "ce": cross_entropy_loss}
 
 
-def quadratic_features(states):
-    """[s_hat, s_hat^2]: D's inputs for disc_features="quadratic", (m, 2n)."""
-    return np.concatenate([states, states * states], axis=1)
-
-
-DISCRIMINATOR_FEATURES = {"linear": None, "quadratic": quadratic_features}
-
-
 class Discriminator:
     """D(s_hat, a) = sigmoid(w_a . s_hat + c_a): "this pair is the expert's", on normalised states.
 
@@ -372,26 +359,17 @@ class Discriminator:
     loss: "ls" (`least_squares_loss`, the paper's) or "ce" (`cross_entropy_loss`, GAIL's).
     """
 
-    def __init__(self, n_actions, n_features, *, l2=0.0, loss="ls", features="linear"):
+    def __init__(self, n_actions, n_features, *, l2=0.0, loss="ls"):
         n_actions, n_features = _check_int("n_actions", n_actions, 1), _check_int(
             "n_features", n_features, 1)
         self.l2 = _check_float("l2", l2, allow_zero=True)
         self.loss = _check_choice("loss", loss, DISCRIMINATOR_LOSSES)
-        self.features = _check_choice("features", features, DISCRIMINATOR_FEATURES)
-        width = n_features if features == "linear" else 2 * n_features
-        self.n_features = n_features
-        self.weights = np.zeros((n_actions, width))   # w_a, one row per action
-        self.bias = np.zeros(n_actions)                # c_a
-
-    def _inputs(self, states):
-        """What D sees of normalised states: themselves, or richer features of them."""
-        transform = DISCRIMINATOR_FEATURES[self.features]
-        return states if transform is None else transform(states)
+        self.weights = np.zeros((n_actions, n_features))   # w_a, one row per action
+        self.bias = np.zeros(n_actions)                     # c_a
 
     def _logits(self, states, actions):
-        """w_a . f(s_hat) + c_a for every pair; (m,)."""
-        inputs = self._inputs(states)
-        return (inputs @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
+        """w_a . s_hat + c_a for every pair; (m,)."""
+        return (states @ self.weights.T)[np.arange(states.shape[0]), actions] + self.bias[actions]
 
     def prob(self, states, actions):
         """D(s_hat, a) for normalised states (m, n) and int actions (m,): array (m,)."""
@@ -410,10 +388,10 @@ class Discriminator:
         loss = loss + 0.5 * self.l2 * np.sum(self.weights ** 2)
         grad_w, grad_c = self.l2 * self.weights, np.zeros(p)
         for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
-            # dz_j/dw_a = f(s_hat_j) if a_j == a else 0; dz_j/dc_a = [a_j == a].
+            # dz_j/dw_a = s_hat_j if a_j == a else 0; dz_j/dc_a = [a_j == a].
             per_action = np.zeros((states.shape[0], p))
             per_action[np.arange(states.shape[0]), actions] = g
-            grad_w = grad_w + per_action.T @ self._inputs(states)
+            grad_w = grad_w + per_action.T @ states
             grad_c = grad_c + per_action.sum(axis=0)
         return float(loss), grad_w, grad_c
 
@@ -438,8 +416,7 @@ class Discriminator:
         return -np.log1p(-d)
 
     def copy(self):
-        other = Discriminator(self.weights.shape[0], self.n_features, l2=self.l2, loss=self.loss,
-                              features=self.features)
+        other = Discriminator(*self.weights.shape, l2=self.l2, loss=self.loss)
         other.weights, other.bias = self.weights.copy(), self.bias.copy()
         return other
 
@@ -636,7 +613,7 @@ def _check_ars_update(theta, deltas, r_plus, r_minus, step_size, top_k):
 
 def _check_pairs(disc, name, states, actions):
     """Normalised states (m, n) and actions (m,) that fit the discriminator `disc`."""
-    states = _check_array(f"{name} states", states, (None, disc.n_features))
+    states = _check_array(f"{name} states", states, (None, disc.weights.shape[1]))
     actions = _check_actions(f"{name} actions", actions, states.shape[0], disc.weights.shape[0])
     return states, actions
 
@@ -683,8 +660,7 @@ def _check_demos(demos, n_actions, n_features=None):
 
 def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
           workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, disc_loss="ls",
-          disc_features="linear", rollout_reward="sum", relative_noise=0.0, max_steps=None,
-          callback=None, state=None, oracle=None):
+          rollout_reward="sum", max_steps=None, callback=None, state=None, oracle=None):
     """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
 
     Works with any environment with gymnasium's API and a discrete action space
@@ -746,8 +722,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     hp = _check_hyperparameters(
         n_directions=n_directions, top_k=top_k, step_size=step_size, noise=noise,
         disc_steps=disc_steps, disc_lr=disc_lr, disc_l2=disc_l2, disc_loss=disc_loss,
-        disc_features=disc_features, rollout_reward=rollout_reward,
-        relative_noise=relative_noise, seed=seed, max_steps=max_steps)
+        rollout_reward=rollout_reward, seed=seed, max_steps=max_steps)
     config = dataclasses.asdict(hp)
     workers = _check_int("workers", workers, 1)
     if callback is not None and not callable(callback):
@@ -785,8 +760,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
 
 
 def _check_hyperparameters(*, n_directions, top_k, step_size, noise, disc_steps, disc_lr,
-                           disc_l2, disc_loss, disc_features, rollout_reward, relative_noise,
-                           seed, max_steps):
+                           disc_l2, disc_loss, rollout_reward, seed, max_steps):
     """The Hyperparameters a run keeps (and a resumed run must repeat), checked."""
     n_directions = _check_int("n_directions", n_directions, 1)
     return Hyperparameters(
@@ -796,9 +770,7 @@ def _check_hyperparameters(*, n_directions, top_k, step_size, noise, disc_steps,
         disc_lr=_check_float("disc_lr", disc_lr),
         disc_l2=_check_float("disc_l2", disc_l2, allow_zero=True),
         disc_loss=_check_choice("disc_loss", disc_loss, DISCRIMINATOR_LOSSES),
-        disc_features=_check_choice("disc_features", disc_features, DISCRIMINATOR_FEATURES),
         rollout_reward=_check_choice("rollout_reward", rollout_reward, ("sum", "mean")),
-        relative_noise=_check_float("relative_noise", relative_noise, allow_zero=True),
         seed=_check_int("seed", seed, 0),
         max_steps=None if max_steps is None else _check_int("max_steps", max_steps, 1))
 
@@ -1173,17 +1145,12 @@ def _stat_from_arrays(count, mean, m2):
     return stat
 
 
-def _disc_from_arrays(weights, bias, l2, loss, features):
-    """A Discriminator from its saved weights, bias, l2, loss and features; bad values:
-    ValueError."""
+def _disc_from_arrays(weights, bias, l2, loss):
+    """A Discriminator from its saved weights, bias, l2 and loss; bad values: ValueError."""
     weights = np.asarray(weights, dtype=np.float64)
     if weights.ndim != 2:
         raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
-    width = weights.shape[1] if features == "linear" else weights.shape[1] // 2
-    disc = Discriminator(weights.shape[0], width, l2=float(np.asarray(l2)), loss=loss,
-                         features=features)
-    if disc.weights.shape != weights.shape:
-        raise ValueError(f"weights of shape {weights.shape} do not fit {features} features")
+    disc = Discriminator(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)), loss=loss)
     disc.weights = _check_array("weights", weights, weights.shape).copy()
     disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
     return disc
@@ -1222,10 +1189,8 @@ def load_state(path):
         if not isinstance(texts["config"], dict):
             raise ValueError("config must be a dict")
         disc = _disc_from_arrays(arrays["disc_weights"], arrays["disc_bias"], arrays["disc_l2"],
-                                 texts["config"].get("disc_loss", "ls"),
-                                 texts["config"].get("disc_features", "linear"))
-        if (stat.mean.shape[0] != theta.shape[1] or disc.n_features != theta.shape[1]
-                or disc.weights.shape[0] != theta.shape[0]):
+                                 texts["config"].get("disc_loss", "ls"))
+        if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
             raise ValueError("theta, the running statistic and the discriminator disagree in size")
         history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
         if not isinstance(history, list) or len(history) != int(iteration) or \
@@ -1276,11 +1241,11 @@ class Config:
 
     iters: int = 200
     """Max Iteration: the number of AILRS iterations."""
-    n_directions: int = 16
+    n_directions: int = 32
     """N: random directions sampled per iteration (2N rollouts)."""
-    top_k: int = 8
-    """K: number of best directions used in the update of theta."""
-    step_size: float = 0.05
+    top_k: int = 32
+    """K: number of best directions used in the update of theta (K = N: all of them)."""
+    step_size: float = 0.025
     """α: the ARS step size."""
     noise: float = 0.05
     """ν: scale of the exploration noise, θ ± νδ."""
@@ -1292,14 +1257,8 @@ class Config:
     """L2 weight on the discriminator's weights."""
     disc_loss: str = "ls"
     """The discriminator's loss: ls (the paper's least squares) or ce (GAIL's cross-entropy)."""
-    disc_features: str = "linear"
-    """The discriminator's inputs: linear (the normalised state) or quadratic (it and its squares)."""
     rollout_reward: str = "sum"
     """A rollout's reward from its steps' -log(1 - D): sum (departure 2) or mean (the paper's)."""
-    relative_noise: float = 0.0
-    """0, or the least size of the perturbations ν δ relative to θ (ν_t ≥ this ‖θ_t‖ / √(p n))."""
-    rollout_steps: int = 0
-    """Cap on a training rollout's decision steps; 0: the whole episode."""
     reward: str = "discriminator"
     """discriminator (AILRS), or oracle: a diagnostic rewarding the expert's actions, not imitation."""
     seed: int = 0
@@ -1332,16 +1291,15 @@ LIMITS = {
     "iters": (int, 1, 10**6), "n_directions": (int, 1, 1024), "top_k": (int, 1, 1024),
     "step_size": (float, 0.0, 100.0, True), "noise": (float, 0.0, 100.0, True),
     "disc_steps": (int, 0, 10**4), "disc_lr": (float, 0.0, 100.0, True),
-    "disc_l2": (float, 0.0, 100.0), "relative_noise": (float, 0.0, 10.0),
-    "rollout_steps": (int, 0, 10**5), "seed": (int, 0, 2**32 - 1),
+    "disc_l2": (float, 0.0, 100.0), "seed": (int, 0, 2**32 - 1),
     "workers": (int, 0, 4 * (os.cpu_count() or 1)),
     "demo_episodes": (int, 1, 10**4), "eval_episodes": (int, 1, 10**4),
     "eval_every": (int, 0, 10**6), "curve_episodes": (int, 1, 1000), "bc_steps": (int, 0, 10**6),
     "n_rays": (int, 1, 3600), "episode_seconds": (float, 0.0, 3600.0, True),
     "vehicles": (int, 0, 1000),
 }
-CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "disc_features": tuple(DISCRIMINATOR_FEATURES),
-           "rollout_reward": ("sum", "mean"), "reward": ("discriminator", "oracle")}
+CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "rollout_reward": ("sum", "mean"),
+           "reward": ("discriminator", "oracle")}
 
 
 def _number_type(field):
@@ -1757,9 +1715,7 @@ def train_arguments(config, expert):
     return dict(iters=config.iters, n_directions=config.n_directions, top_k=config.top_k,
                 step_size=config.step_size, noise=config.noise, seed=config.seed,
                 disc_steps=config.disc_steps, disc_lr=config.disc_lr, disc_l2=config.disc_l2,
-                disc_loss=config.disc_loss, disc_features=config.disc_features,
-                rollout_reward=config.rollout_reward, relative_noise=config.relative_noise,
-                max_steps=config.rollout_steps or None,
+                disc_loss=config.disc_loss, rollout_reward=config.rollout_reward,
                 oracle=expert_oracle(expert) if config.reward == "oracle" else None)
 
 
@@ -1845,7 +1801,8 @@ def plan_resume(folder, given, demos_path):
             raise ValueError(f"--demos {demos_path!r} are not the demonstrations {folder} "
                              "trained on (its demos.npz); resume without --demos")
     expected = dict(dataclasses.asdict(_check_hyperparameters(**{
-        k: v for k, v in train_arguments(config, None).items() if k not in ("iters", "oracle")})),
+        k: v for k, v in train_arguments(config, None).items() if k not in ("iters", "oracle")},
+        max_steps=None)),
         demos_sha256=demos_digest(demos))
     differing = sorted(k for k in set(expected) | set(state.config)
                        if expected.get(k) != state.config.get(k))

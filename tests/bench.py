@@ -106,16 +106,16 @@ def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):
 # reports.
 VALIDATION_SEED_BASE = 2**31 + 3 * 10**6
 
+# The settings that issue #10's sweeps compared (the README has the figures). Three more were
+# measured with options since removed for not helping (quadratic discriminator features, a
+# perturbation scale relative to ||theta||, 40-step training rollouts): see the README.
 SWEEPS = {
     "climb": [
-        dict(),
-        dict(top_k=16, step_size=0.025),
+        dict(n_directions=16, top_k=8, step_size=0.05),
+        dict(n_directions=16, top_k=16, step_size=0.025),
         dict(n_directions=32, top_k=32, step_size=0.025),
         dict(n_directions=32, top_k=32, step_size=0.0125),
         dict(n_directions=32, top_k=32, step_size=0.025, reward="oracle"),
-        dict(n_directions=32, top_k=32, step_size=0.025, disc_features="quadratic"),
-        dict(n_directions=32, top_k=32, step_size=0.025, relative_noise=0.1),
-        dict(n_directions=64, top_k=64, step_size=0.025, rollout_steps=40),
         dict(n_directions=32, top_k=32, step_size=0.025, disc_steps=30),
         dict(n_directions=48, top_k=48, step_size=0.025),
     ],
