@@ -84,7 +84,7 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
         for i in range(hp.n_directions):
             thetas += [theta + hp.noise * deltas[i], theta - hp.noise * deltas[i]]
             seeds += [int(env_seeds[i]), int(env_seeds[i])]
-        rollouts = collect(thetas, mu, sigma, seeds)   # PLUMBING: here, or in worker processes
+        rollouts = collect(thetas, mu, sigma, seeds)   # PLUMBING: batched, or in worker processes
         policy_obs = np.concatenate([r.observations for r in rollouts])
         policy_actions = np.concatenate([r.actions for r in rollouts])
 
@@ -189,20 +189,24 @@ class RunningStat:
         """Fold in another set of `count` states with mean `mean` and M2 `m2` (Chan et al.)."""
         if count == 0:
             return
+        ### BEGIN SOLUTION running-stat
         total = self.count + count
         delta = mean - self.mean
         self.mean = self.mean + delta * (count / total)
         self.m2 = self.m2 + m2 + delta * delta * (self.count * count / total)
         self.count = total
+        ### END SOLUTION running-stat
 
     def push_batch(self, states):
         """Add a batch of states, array (m, n); m may be 0."""
         states = _check_array("states", states, (None, self.mean.shape[0]))
         if states.shape[0] == 0:
             return
+        ### BEGIN SOLUTION running-stat
         batch_mean = states.mean(axis=0)
         batch_m2 = ((states - batch_mean) ** 2).sum(axis=0)
         self._combine(states.shape[0], batch_mean, batch_m2)
+        ### END SOLUTION running-stat
 
     def merge(self, other):
         """Fold another RunningStat of the same size into this one."""
@@ -317,12 +321,14 @@ def least_squares_loss(z_exp, z_pol):
     z_exp (m_e,), z_pol (m_p,): the logits of the expert's and of the policy's pairs. Returns
     (L, dL/dz of the expert's pairs (m_e,), dL/dz of the policy's pairs (m_p,)).
     """
+    ### BEGIN SOLUTION ls-discriminator
     d_exp, d_pol = _sigmoid(z_exp), _sigmoid(z_pol)
     loss = 0.5 * np.mean((d_exp - 1.0) ** 2) + 0.5 * np.mean(d_pol ** 2)
     # Chain rule: dL/dD times dD/dz = D (1 - D), per pair, with the 1/m of the means.
     g_exp = (d_exp - 1.0) * d_exp * (1.0 - d_exp) / d_exp.shape[0]
     g_pol = d_pol * d_pol * (1.0 - d_pol) / d_pol.shape[0]
     return loss, g_exp, g_pol
+    ### END SOLUTION ls-discriminator
 
 
 def cross_entropy_loss(z_exp, z_pol):
@@ -386,6 +392,7 @@ class Discriminator:
         loss, g_exp, g_pol = DISCRIMINATOR_LOSSES[self.loss](self._logits(s_exp, a_exp),
                                                              self._logits(s_pol, a_pol))
         loss = loss + 0.5 * self.l2 * np.sum(self.weights ** 2)
+        ### BEGIN SOLUTION ls-discriminator
         grad_w, grad_c = self.l2 * self.weights, np.zeros(p)
         for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
             # dz_j/dw_a = s_hat_j if a_j == a else 0; dz_j/dc_a = [a_j == a].
@@ -394,6 +401,7 @@ class Discriminator:
             grad_w = grad_w + per_action.T @ states
             grad_c = grad_c + per_action.sum(axis=0)
         return float(loss), grad_w, grad_c
+        ### END SOLUTION ls-discriminator
 
     def update(self, s_exp, a_exp, s_pol, a_pol, *, steps, lr):
         """`steps` plain gradient-descent steps of size `lr`; returns the loss after them.
@@ -432,8 +440,10 @@ def top_directions(r_plus, r_minus, top_k):
     The paper does not say how; ARS's code keeps every direction above a percentile, which can
     keep more than K when returns tie.
     """
+    ### BEGIN SOLUTION ars-update
     best = np.maximum(r_plus, r_minus)
     return np.argsort(-best, kind="stable")[:top_k]
+    ### END SOLUTION ars-update
 
 
 def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
@@ -447,6 +457,7 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
     """
     theta, deltas, r_plus, r_minus, step_size, top_k = _check_ars_update(
         theta, deltas, r_plus, r_minus, step_size, top_k)
+    ### BEGIN SOLUTION ars-update
     n_directions = deltas.shape[0]
     keep = top_directions(r_plus, r_minus, top_k)
     sigma_r = np.std(np.concatenate([r_plus[keep], r_minus[keep]]))
@@ -456,6 +467,7 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
     # constant factor N/K on alpha, so an alpha tuned for ARS is N/K times too small here.
     step = np.tensordot(r_plus[keep] - r_minus[keep], deltas[keep], axes=1)   # (p, n)
     return theta + step_size / (n_directions * sigma_r) * step
+    ### END SOLUTION ars-update
 
 
 # =============================================================================================
@@ -1451,6 +1463,43 @@ def fit_bc(observations, actions, n_actions, *, steps=500, lr=None, l2=1e-4):
     if not np.all(np.isfinite(theta)):
         raise FloatingPointError("behaviour cloning diverged: theta is not finite")
     return theta, mu, sigma
+
+
+def dagger(env, oracle, demos, *, rounds=8, episodes=20, bc_steps=2000, seed_base=10**6):
+    """DAgger (Ross, Gordon & Bagnell 2011), with the expert as the oracle: what the linear
+    policy class can reach on its own states.
+
+    Round r fits BC (`fit_bc`) on all the pairs so far, runs that policy for `episodes`
+    episodes (env seeds seed_base + r * episodes + i, the +i-th of round r), and adds every
+    state it visited, labelled with the oracle's action. Round 0 is plain BC on `demos`.
+    DAgger asks the expert about the learner's own states, which AILRS may not: it is a
+    reference for the policy class, not a baseline of the paper.
+
+    Args:
+        env: an environment with gymnasium's API (batched if it has batch_of, as the highway).
+        oracle: states (m, n) -> the expert's actions (m,) (e.g. `expert_oracle(expert)`).
+        demos: the expert's demonstrations (a pair, or an object with .observations/.actions).
+        rounds, episodes, bc_steps: rounds of DAgger, learner episodes a round, BC's steps.
+
+    Returns:
+        (policies, pairs): the LinearPolicy of every round, round 0 first, and the number of
+        pairs each was fitted on.
+    """
+    n_actions, n_features = _env_sizes(env)
+    states, actions = _check_demos(demos, n_actions, n_features)
+    policies, pairs = [], []
+    for r in range(rounds):
+        pairs.append(len(actions))
+        ### BEGIN SOLUTION dagger
+        policy = LinearPolicy(*fit_bc(states, actions, n_actions, steps=bc_steps))
+        tasks = [(policy.theta, policy.mu, policy.sigma, seed_base + r * episodes + i, None)
+                 for i in range(episodes)]
+        for visited in _run_tasks(env, {}, tasks):       # the learner's own states ...
+            states = np.concatenate([states, visited.observations])
+            actions = np.concatenate([actions, oracle(visited.observations)])  # ... labelled
+        ### END SOLUTION dagger
+        policies.append(policy)
+    return policies, pairs
 
 
 def bc_accuracy(theta, mu, sigma, observations, actions):

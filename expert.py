@@ -35,7 +35,7 @@ observations and actions, each episode's seed and whether it ended by collision,
 per-episode metrics. Files are one `.npz` of plain arrays with a JSON metadata record, written
 atomically, checked by a SHA-256 digest and loaded with ``allow_pickle=False``.
 
-    python expert.py --episodes 20 --out demos.npz    # record demonstrations
+    python expert.py --episodes 20 --n-rays 16 --out demos.npz  # demonstrations for ailrs.py
     python expert.py --watch                          # watch the expert drive
     python expert.py --compare 50                     # expert vs keep-lane vs random table
 """

@@ -54,7 +54,7 @@ Reward (for evaluation only; imitation never sees it), per decision step::
     lane change   −0.5 per LEFT / RIGHT decision that is not a violation
     overtake      +0.5 per vehicle the ego passed during the step
     violation     −0.1 per lane change towards a road edge
-    collision     −10 when the ego touches another vehicle (pymunk shape query)
+    collision     −10 when the ego touches another vehicle (pymunk's collision detection)
 
 ``info`` holds those terms (``reward_longitudinal``, ``reward_lane_change``,
 ``reward_overtake``, ``reward_violation``, ``reward_collision``) and running counters since
@@ -65,6 +65,11 @@ Traffic keeps a constant density around the ego: a vehicle more than ``traffic_b
 behind the ego is moved ahead to the far end of the window, one more than ``traffic_ahead``
 ahead is moved behind, each only into a lane where it overlaps no one. Both ends lie beyond the
 LIDAR's range, so nobody pops up in view, and slowing down does not empty the road.
+
+Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep, the numpy state
+with a leading episode axis and each episode in its own pymunk space, and `Highway` is a batch
+of one. Episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)``
+stepped with the same actions; the trainer runs its rollouts that way (``env.batch_of(B)``).
 
 Run ``python highway.py`` to watch a short drive in the terminal.
 """

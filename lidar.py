@@ -104,17 +104,22 @@ class Lidar:
         return np.array(out, dtype=np.float64).reshape(len(starts), self.n_rays) * self.max_range
 
     def scan_reference(self, space, position, heading, exclude=0, moved=()):
-        """The same scan through pymunk's public ``Space.segment_query_first`` (slower)."""
+        """The same scan as `scan` through pymunk's public ``Space.segment_query_first``
+        (slower): one query a ray, from the sensor to ``ray_ends(position, heading)[k]``,
+        reading the first hit's distance (its ``alpha``, the fraction of the ray travelled, times
+        ``max_range``), or ``max_range`` where the ray hits nothing."""
         for body in moved:
             space.reindex_shapes_for_body(body)
         ray_filter = self._filter(exclude)
         start = (float(position[0]), float(position[1]))
+        ### BEGIN SOLUTION lidar-scan
         out = np.full(self.n_rays, self.max_range)
         for k, end in enumerate(self.ray_ends(start, heading).tolist()):
             hit = space.segment_query_first(start, end, self.radius, ray_filter)
             if hit is not None:
                 out[k] = hit.alpha * self.max_range
         return out
+        ### END SOLUTION lidar-scan
 
     @staticmethod
     def _filter(exclude):

@@ -174,33 +174,24 @@ def sweep(name, iters, seeds, every, episodes, processes):
 
 
 def dagger(rounds=8, episodes=20):
-    """How far the linear policy class can agree with the expert on its own states.
-
-    DAgger (Ross et al. 2011): fit BC, run it, label the states it visits with the expert's
-    actions, add them to the data, refit. It queries the expert on the learner's states, which
-    AILRS may not, so it is a reference for the policy class, not a baseline for the paper.
-    """
+    """How far the linear policy class can agree with the expert on its own states
+    (`ailrs.dagger`), each round's policy evaluated on held-out episodes."""
     import ailrs
-    from expert import Expert, record, run_episode
+    from expert import Expert, record
 
     config = ailrs.Config()
-    env = Highway(**ailrs.env_config(config))
+    env = ailrs.make_highway(config)
     expert = Expert.for_env(env)
     demos = record(env, expert, config.demo_episodes, ailrs.DEMO_SEED_BASE)
-    states, actions = demos.observations, demos.actions
     print(f"DAgger on the experiment's highway ({config.n_rays} rays), {episodes} held-out "
           "episodes a round")
-    for r in range(rounds):
-        policy = ailrs.LinearPolicy(*ailrs.fit_bc(states, actions, env.action_space.n,
-                                            steps=config.bc_steps))
-        held_out = ailrs.evaluate(env, policy.act, expert, episodes)
-        print(f"round {r}: {len(actions):6d} pairs  on-policy agreement "
+    policies, pairs = ailrs.dagger(env, ailrs.expert_oracle(expert), demos, rounds=rounds,
+                                   episodes=episodes, bc_steps=config.bc_steps)
+    for r, (policy, fitted_on) in enumerate(zip(policies, pairs)):
+        held_out = ailrs.evaluate(env, policy, expert, episodes)
+        print(f"round {r}: {fitted_on:6d} pairs  on-policy agreement "
               f"{held_out['agreement'].mean():.3f}  speed {held_out['speed'].mean():.1f} km/h  "
               f"collisions/100 {100 * held_out['collision'].mean():.0f}", flush=True)
-        for i in range(episodes):  # new states, labelled by the expert (seeds below 2**31)
-            obs, _, _ = run_episode(env, policy.act, 10**6 + r * episodes + i)
-            states = np.concatenate([states, obs])
-            actions = np.concatenate([actions, [expert(o) for o in obs]])
 
 
 def main(argv=None):

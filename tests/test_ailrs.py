@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import ailrs
-from toy_env import ToyEnv, agreement, expert_demos
+from gradcheck import assert_gradient
+from toy_env import ToyEnv, agreement, expert_action, expert_demos
 
 ROOT = Path(__file__).resolve().parent.parent
 HISTORY_KEYS = {"iteration", "d_expert", "d_policy", "reward_mean", "reward_max", "disc_loss",
@@ -82,6 +83,35 @@ def test_ars_update_bad_input(change, message):
                          args.pop("r_minus"), **args)
 
 
+def ars_update_by_loops(theta, deltas, r_plus, r_minus, step_size, top_k):
+    """Algorithm 1's update written as plainly as possible, for comparison."""
+    order = sorted(range(len(r_plus)), key=lambda i: (-max(r_plus[i], r_minus[i]), i))[:top_k]
+    kept = [r_plus[i] for i in order] + [r_minus[i] for i in order]
+    mean = sum(kept) / len(kept)
+    sigma_r = math.sqrt(sum((r - mean) ** 2 for r in kept) / len(kept))
+    if sigma_r == 0:
+        return np.array(theta, dtype=float)
+    new = np.array(theta, dtype=float)
+    for i in order:
+        new = new + step_size / (len(r_plus) * sigma_r) * (r_plus[i] - r_minus[i]) * deltas[i]
+    return new
+
+
+def test_ars_update_against_a_plain_loop_reference():
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        n, k = int(rng.integers(1, 9)), 0
+        k = int(rng.integers(1, n + 1))
+        theta = rng.normal(size=(3, 4))
+        deltas = rng.normal(size=(n, 3, 4))
+        r_plus, r_minus = rng.normal(size=n), rng.normal(size=n)
+        if rng.random() < 0.3:   # ties between directions
+            r_plus[: n // 2] = r_minus[: n // 2] = 1.0
+        got = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.07, top_k=k)
+        want = ars_update_by_loops(theta, deltas, r_plus, r_minus, 0.07, k)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
 # --------------------------------------------------------------------------- Discriminator ---
 
 def test_discriminator_starts_at_one_half():
@@ -90,9 +120,10 @@ def test_discriminator_starts_at_one_half():
     np.testing.assert_array_equal(disc.prob(rng.normal(size=(5, 4)), [0, 1, 2, 0, 1]), 0.5)
 
 
-def test_discriminator_gradient_matches_finite_differences():
+@pytest.mark.parametrize("loss", ["ls", "ce"])
+def test_discriminator_gradient_matches_finite_differences(loss):
     rng = np.random.default_rng(1)
-    disc = ailrs.Discriminator(3, 4, l2=0.1)
+    disc = ailrs.Discriminator(3, 4, l2=0.1, loss=loss)
     disc.weights = rng.normal(size=(3, 4))
     disc.bias = rng.normal(size=3)
     s_exp, a_exp = rng.normal(size=(7, 4)), rng.integers(0, 3, size=7)
@@ -100,25 +131,27 @@ def test_discriminator_gradient_matches_finite_differences():
     _, grad_w, grad_c = disc.loss_and_grad(s_exp, a_exp, s_pol, a_pol)
 
     def loss_at(weights, bias):
-        probe = ailrs.Discriminator(3, 4, l2=0.1)
+        probe = ailrs.Discriminator(3, 4, l2=0.1, loss=loss)
         probe.weights, probe.bias = weights, bias
         return probe.loss_and_grad(s_exp, a_exp, s_pol, a_pol)[0]
 
-    h = 1e-6
-    numeric_w = np.zeros_like(grad_w)
-    for index in np.ndindex(*grad_w.shape):
-        plus, minus = disc.weights.copy(), disc.weights.copy()
-        plus[index] += h
-        minus[index] -= h
-        numeric_w[index] = (loss_at(plus, disc.bias) - loss_at(minus, disc.bias)) / (2 * h)
-    numeric_c = np.zeros_like(grad_c)
-    for a in range(3):
-        plus, minus = disc.bias.copy(), disc.bias.copy()
-        plus[a] += h
-        minus[a] -= h
-        numeric_c[a] = (loss_at(disc.weights, plus) - loss_at(disc.weights, minus)) / (2 * h)
-    np.testing.assert_allclose(grad_w, numeric_w, rtol=1e-5, atol=1e-10)
-    np.testing.assert_allclose(grad_c, numeric_c, rtol=1e-5, atol=1e-10)
+    assert_gradient(grad_w, lambda w: loss_at(w, disc.bias), disc.weights)
+    assert_gradient(grad_c, lambda c: loss_at(disc.weights, c), disc.bias)
+
+
+@pytest.mark.parametrize("loss", [ailrs.least_squares_loss, ailrs.cross_entropy_loss])
+def test_loss_derivative_in_the_logits_matches_finite_differences(loss):
+    rng = np.random.default_rng(2)
+    z_exp, z_pol = rng.normal(size=6) * 3, rng.normal(size=5) * 3
+    _, g_exp, g_pol = loss(z_exp, z_pol)
+    assert_gradient(g_exp, lambda z: loss(z, z_pol)[0], z_exp)
+    assert_gradient(g_pol, lambda z: loss(z_exp, z)[0], z_pol)
+
+
+def test_cross_entropy_loss_by_hand():
+    # D = 1/2 on every pair: -log(1/2) on each side, log 4 in all.
+    loss, _, _ = ailrs.cross_entropy_loss(np.zeros(3), np.zeros(2))
+    assert loss == pytest.approx(2 * math.log(2.0), rel=1e-12)
 
 
 def test_discriminator_loss_is_least_squares():
@@ -315,6 +348,29 @@ def test_reward_is_the_sum_over_steps(demos):
     assert history[0]["reward_mean"] == pytest.approx(
         math.log(2) * history[0]["episode_length_mean"])
     assert history[0]["sigma_r"] > 0
+
+
+def test_rollout_reward_mean_is_the_papers_expectation(demos):
+    # With D = 1/2 every step earns log 2: the mean is log 2 whatever the episode's length.
+    _, history = ailrs.train(ToyEnv(max_mistakes=2), demos, iters=1, disc_steps=0, seed=0,
+                             rollout_reward="mean")
+    assert history[0]["reward_mean"] == pytest.approx(math.log(2))
+    assert history[0]["episode_length_mean"] < 20
+    with pytest.raises(ValueError, match="rollout_reward"):
+        ailrs.train(ToyEnv(), demos, iters=1, rollout_reward="median")
+
+
+def test_oracle_reward_counts_the_experts_actions(demos):
+    # The diagnostic's return of a rollout is the number of its steps where it acted as the
+    # expert would; the env's own reward counts exactly that, so the two must agree.
+    def oracle(states):
+        return np.array([expert_action(s) for s in states])
+
+    _, history = ailrs.train(ToyEnv(), demos, iters=3, seed=0, oracle=oracle)
+    for record in history:
+        assert record["reward_mean"] == pytest.approx(record["env_return_mean"])
+    with pytest.raises(ValueError, match="oracle"):
+        ailrs.train(ToyEnv(), demos, iters=1, oracle="expert")
 
 
 def test_plus_and_minus_rollouts_share_an_env_seed(demos):

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 import ailrs
-from toy_env import expert_demos
+from gradcheck import assert_gradient
+from toy_env import ToyEnv, agreement, expert_action, expert_demos
 
 
 def test_bc_fits_separable_demonstrations():
@@ -28,15 +29,7 @@ def test_bc_gradient_matches_finite_differences():
     states, actions = rng.normal(size=(30, 4)), rng.integers(0, 3, size=30)
     theta = rng.normal(size=(3, 4))
     _, grad = ailrs.bc_loss_and_grad(theta, states, actions, l2=0.05)
-    numeric = np.zeros_like(theta)
-    h = 1e-6
-    for index in np.ndindex(*theta.shape):
-        plus, minus = theta.copy(), theta.copy()
-        plus[index] += h
-        minus[index] -= h
-        numeric[index] = (ailrs.bc_loss_and_grad(plus, states, actions, 0.05)[0]
-                          - ailrs.bc_loss_and_grad(minus, states, actions, 0.05)[0]) / (2 * h)
-    np.testing.assert_allclose(grad, numeric, rtol=1e-5, atol=1e-10)
+    assert_gradient(grad, lambda t: ailrs.bc_loss_and_grad(t, states, actions, 0.05)[0], theta)
 
 
 def test_bc_loss_by_hand():
@@ -81,3 +74,42 @@ def test_normalize_zeroes_low_variance():
 def test_fit_bc_bad_input(args, kwargs, message):
     with pytest.raises(ValueError, match=message):
         ailrs.fit_bc(*args, **kwargs)
+
+
+def batch_oracle(states):
+    return np.array([expert_action(s) for s in states], dtype=np.int64)
+
+
+def dagger_by_hand(env, demos, rounds, episodes, bc_steps, seed_base):
+    """DAgger written out plainly: fit, run, label with the expert, aggregate."""
+    states, actions = np.asarray(demos[0], dtype=float), np.asarray(demos[1])
+    thetas = []
+    for r in range(rounds):
+        policy = ailrs.LinearPolicy(*ailrs.fit_bc(states, actions, 3, steps=bc_steps))
+        thetas.append(policy.theta)
+        for i in range(episodes):
+            visited = ailrs.rollout(env, policy, seed=seed_base + r * episodes + i).observations
+            states = np.concatenate([states, visited])
+            actions = np.concatenate([actions, batch_oracle(visited)])
+    return thetas, len(actions)
+
+
+def test_dagger_against_a_plain_reference():
+    demos = expert_demos(n_episodes=3)
+    env = ToyEnv(max_mistakes=3)
+    policies, pairs = ailrs.dagger(env, batch_oracle, demos, rounds=3, episodes=4, bc_steps=30,
+                                   seed_base=500)
+    want, total = dagger_by_hand(ToyEnv(max_mistakes=3), demos, 3, 4, 30, 500)
+    assert len(policies) == 3 and pairs[0] == len(demos[1])
+    for policy, theta in zip(policies, want):
+        np.testing.assert_array_equal(policy.theta, theta)
+    # round 0 is behaviour cloning on the demonstrations alone
+    np.testing.assert_array_equal(policies[0].theta, ailrs.fit_bc(*demos, 3, steps=30)[0])
+    assert pairs[1] > pairs[0] and pairs[2] > pairs[1]
+
+
+def test_dagger_agrees_with_the_expert_on_its_own_states():
+    demos = expert_demos(n_episodes=2)
+    policies, _ = ailrs.dagger(ToyEnv(), batch_oracle, demos, rounds=4, episodes=5,
+                               bc_steps=300)
+    assert agreement(policies[-1]) >= 0.95

@@ -10,6 +10,13 @@ from highway import CAT_EGO, Highway
 from lidar import Lidar
 
 
+@pytest.fixture(params=["scan", "scan_reference"])
+def scan(request):
+    """Each analytic test runs on both scans: the fast one (the C call) and the one through
+    pymunk's public Space.segment_query_first (the lidar-scan exercise)."""
+    return lambda lidar, *args, **kwargs: getattr(lidar, request.param)(*args, **kwargs)
+
+
 def box_space(center, size, angle=0.0, category=0b10):
     """A space holding one kinematic box, its bounding box up to date."""
     space = pymunk.Space()
@@ -23,45 +30,45 @@ def box_space(center, size, angle=0.0, category=0b10):
     return space, body
 
 
-def test_ray_straight_at_a_box_face():
+def test_ray_straight_at_a_box_face(scan):
     # Box 4 m long (x) and 10 m wide (y) centred at (10, 0): its near face is the line x = 8.
     space, _ = box_space((10.0, 0.0), (4.0, 10.0))
     lidar = Lidar(n_rays=8, max_range=50.0)
-    d = lidar.scan(space, (0.0, 0.0), heading=0.0)
+    d = scan(lidar, space, (0.0, 0.0), heading=0.0)
     assert d[0] == pytest.approx(8.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("heading", [0.1, 0.3, -0.45])
-def test_oblique_ray_hits_face_at_distance_over_cos(heading):
+def test_oblique_ray_hits_face_at_distance_over_cos(heading, scan):
     # A ray at angle h from the x axis meets the plane x = 8 after 8 / cos(h) metres, as long
     # as it meets it within the face (|8 tan h| < 5).
     space, _ = box_space((10.0, 0.0), (4.0, 10.0))
     lidar = Lidar(n_rays=4, max_range=50.0)
-    d = lidar.scan(space, (0.0, 0.0), heading=heading)
+    d = scan(lidar, space, (0.0, 0.0), heading=heading)
     assert d[0] == pytest.approx(8.0 / math.cos(heading), rel=1e-9)
 
 
-def test_ray_k_points_at_heading_plus_2pi_k_over_n():
+def test_ray_k_points_at_heading_plus_2pi_k_over_n(scan):
     # Box above the sensor (at +y): with heading 0 only ray n/4 (90 degrees) hits it, with
     # heading π/2 only ray 0 does.
     space, _ = box_space((0.0, 20.0), (2.0, 2.0))
     lidar = Lidar(n_rays=16, max_range=50.0)
-    d0 = lidar.scan(space, (0.0, 0.0), heading=0.0)
+    d0 = scan(lidar, space, (0.0, 0.0), heading=0.0)
     assert d0[4] == pytest.approx(19.0)
     assert np.count_nonzero(d0 < 50.0) == 1
-    d1 = lidar.scan(space, (0.0, 0.0), heading=math.pi / 2)
+    d1 = scan(lidar, space, (0.0, 0.0), heading=math.pi / 2)
     assert d1[0] == pytest.approx(19.0)
     assert np.count_nonzero(d1 < 50.0) == 1
 
 
-def test_miss_reads_max_range():
+def test_miss_reads_max_range(scan):
     space, _ = box_space((10.0, 0.0), (4.0, 2.0))
     lidar = Lidar(n_rays=8, max_range=7.5)  # the box is out of range
-    d = lidar.scan(space, (0.0, 0.0), heading=0.0)
+    d = scan(lidar, space, (0.0, 0.0), heading=0.0)
     assert np.all(d == 7.5)
 
 
-def test_the_carrying_car_is_never_seen():
+def test_the_carrying_car_is_never_seen(scan):
     space, _ = box_space((10.0, 0.0), (4.0, 10.0))
     ego = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
     ego_shape = pymunk.Poly.create_box(ego, (5.0, 2.0))
@@ -69,19 +76,19 @@ def test_the_carrying_car_is_never_seen():
     space.add(ego, ego_shape)
     space.reindex_shapes_for_body(ego)
     lidar = Lidar(n_rays=36, max_range=50.0)
-    seen = lidar.scan(space, (0.0, 0.0), 0.0, exclude=0b1)
-    blind = lidar.scan(space, (0.0, 0.0), 0.0, exclude=0)
+    seen = scan(lidar, space, (0.0, 0.0), 0.0, exclude=0b1)
+    blind = scan(lidar, space, (0.0, 0.0), 0.0, exclude=0)
     assert seen[0] == pytest.approx(8.0)
     assert np.all(blind == 0.0)  # without the filter every ray starts inside the ego's box
     assert np.count_nonzero(seen < 50.0) < 36
 
 
-def test_teleported_body_needs_reindex():
+def test_teleported_body_needs_reindex(scan):
     space, body = box_space((10.0, 0.0), (2.0, 2.0))
     lidar = Lidar(n_rays=4, max_range=50.0)
     body.position = (0.0, 20.0)  # teleport: the cached bounding box is still at (10, 0)
-    stale = lidar.scan(space, (0.0, 0.0), 0.0)
-    fresh = lidar.scan(space, (0.0, 0.0), 0.0, moved=[body])
+    stale = scan(lidar, space, (0.0, 0.0), 0.0)
+    fresh = scan(lidar, space, (0.0, 0.0), 0.0, moved=[body])
     assert stale[1] == 50.0  # pymunk does not see it at its new place yet
     assert fresh[1] == pytest.approx(19.0)
     assert fresh[0] == 50.0
@@ -96,6 +103,40 @@ def test_fast_scan_equals_public_pymunk_api():
             fast = env.lidar.scan(env.space, pos, heading, exclude=CAT_EGO)
             ref = env.lidar.scan_reference(env.space, pos, heading, exclude=CAT_EGO)
             np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+
+
+def slab_distance(start, direction, low, high, max_range):
+    """Where a ray first meets an axis-aligned box [low, high] (the slab method), or max_range."""
+    t_near, t_far = -np.inf, np.inf
+    for axis in range(2):
+        if abs(direction[axis]) < 1e-12:
+            if not low[axis] <= start[axis] <= high[axis]:
+                return max_range
+            continue
+        t1 = (low[axis] - start[axis]) / direction[axis]
+        t2 = (high[axis] - start[axis]) / direction[axis]
+        t_near, t_far = max(t_near, min(t1, t2)), min(t_far, max(t1, t2))
+    return t_near if 0.0 <= t_near <= t_far and t_near <= max_range else max_range
+
+
+def test_random_boxes_against_the_slab_method(scan):
+    rng = np.random.default_rng(7)
+    lidar = Lidar(n_rays=24, max_range=40.0)
+    hits = 0
+    for _ in range(40):
+        center = rng.uniform(-25, 25, 2)
+        size = rng.uniform(2.0, 12.0, 2)
+        if np.all(np.abs(center) < size / 2 + 0.5):
+            continue                                   # the sensor would sit inside the box
+        space, _ = box_space(tuple(center), tuple(size))
+        heading = rng.uniform(-np.pi, np.pi)
+        got = scan(lidar, space, (0.0, 0.0), heading)
+        for k, angle in enumerate(heading + lidar.angles):
+            want = slab_distance((0.0, 0.0), (np.cos(angle), np.sin(angle)),
+                                 center - size / 2, center + size / 2, 40.0)
+            assert got[k] == pytest.approx(want, abs=1e-6), (k, got[k], want)
+        hits += np.count_nonzero(got < 40.0)
+    assert hits >= 40
 
 
 @pytest.mark.parametrize("lane", [0, 2, 4])
