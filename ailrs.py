@@ -1281,9 +1281,9 @@ class Config:
     """Expert episodes recorded as demonstrations (env seeds 2**31 + i)."""
     eval_episodes: int = 20
     """Held-out evaluation episodes per policy (env seeds 2**31 + 10**6 + i)."""
-    eval_every: int = 10
+    eval_every: int = 20
     """Evaluate θ_t (no noise) every this many iterations for the learning curve; 0: never."""
-    curve_episodes: int = 5
+    curve_episodes: int = 10
     """Held-out episodes of each learning-curve point (env seeds 2**31 + 2·10**6 + i)."""
     bc_steps: int = 2000
     """Gradient steps of the behaviour-cloning fit."""

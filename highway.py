@@ -84,6 +84,7 @@ import time
 import numpy as np
 import pymunk
 import pymunk.batch
+from pymunk._chipmunk_cffi import ffi, lib
 
 from lidar import Lidar
 
@@ -869,11 +870,16 @@ class HighwayBatch:
                 len(native), layout.float_stride)
             buffer = pymunk.batch.Buffer()
             buffer.set_float_buf(self._pose[b])   # pymunk reads episode b's rows from here
+            # What pymunk.batch.set_space_bodies hands chipmunk, made once (see _sync_many).
+            records = ffi.new("pmBatchedData *")
+            records.fields = pose_fields.value
+            records.floatArray = buffer._float_arr
+            records.intArray = buffer._int_arr
             self.spaces.append(space)
             self.bodies.append(bodies)
             self.shapes.append(shapes)
             self._pose_rows.append(rows)
-            self._pose_buffers.append(buffer)
+            self._pose_buffers.append((buffer, records))
         # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
         # all the episodes are written in three numpy operations.
         self._same_rows = all(rows == slice(0, self.n_vehicles + 1) for rows in self._pose_rows)
@@ -897,15 +903,21 @@ class HighwayBatch:
             self._pose[:, :n, self._col_x] = self.x
             self._pose[:, :n, self._col_x + 1] = self.y
             self._pose[:, :n, self._col_angle] = self.heading
+        # The C calls pymunk.batch.set_space_bodies and Space.step make, made directly: the
+        # Python wrappers around them cost more than chipmunk's work here (no body is ever
+        # added, removed or given a post-step callback, which is all the wrappers add).
+        set_poses = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
         for b in episodes:
             if not self._same_rows:
                 rows = self._pose_rows[b]
                 self._pose[b, rows, self._col_x] = self.x[b]
                 self._pose[b, rows, self._col_x + 1] = self.y[b]
                 self._pose[b, rows, self._col_angle] = self.heading[b]
-            pymunk.batch.set_space_bodies(self.spaces[b], self._pose_fields,
-                                          self._pose_buffers[b])
-            self.spaces[b].step(self.dt)
+            buffer, records = self._pose_buffers[b]
+            size, buffer._float_arr.num = buffer._float_arr.num, 0   # read from the start
+            lib.cpSpaceEachBody(self.spaces[b]._space, set_poses, records)
+            buffer._float_arr.num = size
+            lib.cpSpaceStep(self.spaces[b]._space, self.dt)
 
     def _sync_needed(self, last_substep):
         """(B,) bool: the episodes whose pymunk space must get this substep's poses.
