@@ -22,6 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # the project's modules
 
 from highway import DEFAULTS, Highway, HighwayBatch  # noqa: E402
+from wrappers import OneByOne  # noqa: E402
 
 # highway-env's highway-v0: 4 lanes, 50 vehicles, 15 Hz physics, 1 Hz decisions; with
 # LidarObservation's 16 cells up to 60 m. highway-v0 itself does about 5.3 decision steps a
@@ -62,21 +63,6 @@ def batch_steps_per_second(config, steps, size=32, seed=0, repeats=3):
                 batch.reset()
         best = max(best, done / (time.perf_counter() - start))
     return best
-
-
-class OneByOne:
-    """The highway without `batch_of`, so that `ailrs.train` runs its rollouts one by one."""
-
-    def __init__(self, **config):
-        self.env = Highway(**config)
-        self.action_space, self.observation_space = (self.env.action_space,
-                                                     self.env.observation_space)
-
-    def reset(self, *, seed=None, options=None):
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, action):
-        return self.env.step(action)
 
 
 def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):

@@ -8,6 +8,7 @@ import pytest
 
 import ailrs
 from highway import CAR_LENGTH, CAR_WIDTH, CONTACT_RADIUS, Highway, HighwayBatch
+from wrappers import OneByOne
 
 SEEDS = list(range(40, 64))
 
@@ -116,21 +117,6 @@ def test_batch_bad_input():
         batch.step(np.array([0, 7]))
     with pytest.raises(ValueError, match="0 KEEP"):
         batch.step([0, 1.5])
-
-
-class OneByOne:
-    """The highway without `batch_of`: the trainer then runs its rollouts one by one."""
-
-    def __init__(self, **config):
-        self.env = Highway(**config)
-        self.action_space, self.observation_space = (self.env.action_space,
-                                                     self.env.observation_space)
-
-    def reset(self, *, seed=None, options=None):
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, action):
-        return self.env.step(action)
 
 
 SMALL = dict(n_rays=8, vehicles=8, episode_seconds=8.0)
