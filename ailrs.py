@@ -696,8 +696,10 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         step_size: alpha, the ARS step size (divided by N sigma_R, see `ars_update`).
         noise: nu, the scale of the perturbations theta +- nu delta_i.
         seed: the one seed every random draw derives from (directions and env seeds).
-        workers: processes that run the rollouts; 1 runs them in this process. The result is
-            bit-identical for any number.
+        workers: processes that run the rollouts; 1 runs them in this process. Where the env
+            can step many episodes at once (it has batch_of(size), as the highway does), each
+            process runs its share in lockstep (`rollout_batch`). The result is bit-identical
+            for any number, batched or not.
         disc_steps: gradient steps on the discriminator per iteration.
         disc_lr: the discriminator's gradient-descent step size. The curvature of its loss grows
             with the largest eigenvalue of the normalised states' second moment, so with many
@@ -710,7 +712,9 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         max_steps: cap on the length of a training rollout, or None to let the env end episodes.
         callback: called as callback(state, record) after every iteration, with a TrainState
             snapshot that training never changes afterwards (save it to checkpoint; keep the
-            last one to survive Ctrl-C) and that iteration's history record.
+            last one to survive Ctrl-C) and that iteration's history record. It may add keys
+            to the record (the experiment adds its learning-curve point), which the snapshot's
+            history then holds too; training never reads them.
         state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
             the same hyperparameters, and is not modified.
         oracle: None (AILRS), or a DIAGNOSTIC that is not imitation: a function from states
@@ -724,7 +728,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         per iteration (from the first iteration of the run, including resumed ones) with keys
         iteration, d_expert, d_policy, reward_mean, reward_max, disc_loss, sigma_r,
         episode_length_mean, env_return_mean, info_mean (the mean of each numeric entry of the
-        rollouts' last info dicts), states_seen, theta_norm, seconds.
+        rollouts' last info dicts), states_seen, theta_norm, seconds. The state's config also
+        pins the demonstrations by a digest (demos_sha256): a resume must use the same ones.
 
     Raises:
         ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
@@ -855,7 +860,6 @@ class _IterationRecorder:
             raise FloatingPointError("theta became NaN or inf")
         r_plus, r_minus = returns[0::2], returns[1::2]
         keep = top_directions(r_plus, r_minus, self.config["top_k"])
-
         record = {
             "iteration": t - 1,
             "d_expert": float(np.mean(disc.prob(expert_hat, self.demo_actions))),
