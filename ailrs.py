@@ -1020,8 +1020,10 @@ def _env_sizes(env):
 # The training state: everything needed to continue a run exactly where it stopped
 # ---------------------------------------------------------------------------------------------
 
-# Version tag written into every saved training state.
+# Version tag written into every saved training state, and the most bytes of arrays a state may
+# declare (checked from the .npy headers before any data is read).
 STATE_FORMAT = "ailrs-train-state-v1"
+MAX_STATE_BYTES = 2**30
 
 
 @dataclasses.dataclass
@@ -1182,6 +1184,7 @@ def load_state(path):
     keys = ("format", "iteration", "theta", "stat_count", "stat_mean", "stat_m2",
             "disc_weights", "disc_bias", "disc_l2", "rng_state", "history", "config")
     try:
+        npz_headers(path, MAX_STATE_BYTES)   # sizes and dtypes first, before any data is read
         with np.load(path, allow_pickle=False) as data:
             missing = [key for key in keys if key not in data.files]
             if missing:
@@ -1212,8 +1215,6 @@ def load_state(path):
         if not isinstance(history, list) or len(history) != int(iteration) or \
                 not all(isinstance(record, dict) for record in history):
             raise ValueError("history must be a list of one dict per completed iteration")
-        if not isinstance(config, dict):
-            raise ValueError("config must be a dict")
         _generator_from_state(rng_state)   # raises ValueError if the state is unusable
     except FileNotFoundError:
         raise
@@ -1343,11 +1344,7 @@ def check_config(config, source=None):
                 raise ValueError(f"{name(field.name)} must be one of "
                                  f"{', '.join(CHOICES[field.name])}; got {value!r}")
             continue
-        kind, low, high, *above = LIMITS[field.name]
-        whole = isinstance(value, int) and not isinstance(value, bool)
-        number = whole or isinstance(value, float)
-        in_range = number and (low < value if above else low <= value) and value <= high
-        if not ((whole if kind is int else number) and in_range):
+        if not _number_type(field.name).accepts(value):
             raise ValueError(f"{name(field.name)} must be {_allowed(field.name)}; got {value!r}")
     if config.top_k > config.n_directions:
         raise ValueError(f"{name('top_k')} must be at most n_directions ({config.n_directions});"
@@ -1641,9 +1638,8 @@ def plot_results(results, history, folder, curve=()):
 # results.json; every file written atomically
 # ---------------------------------------------------------------------------------------------
 
-# Most bytes of arrays a policy.npz or a state.npz may declare (checked before reading them).
+# Most bytes of arrays a policy.npz may declare (checked before reading it).
 MAX_POLICY_BYTES = 2**26
-MAX_STATE_BYTES = 2**30
 
 
 def _write_text(path, text):

@@ -50,8 +50,8 @@ import zipfile
 
 import numpy as np
 
-# The atomic write of every file the project writes lives with the run folder, in ailrs.py's
-# plumbing (its top, Algorithm 1, needs numpy alone and imports nothing of ours at load).
+# The project's one atomic file write and its header-only .npz check live in ailrs.py's
+# plumbing (ailrs imports nothing of ours at load, so this makes no cycle).
 from ailrs import npz_headers, write_atomic
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
                      RIGHT, SEED, SEED_MAX, Highway, OneLineParser, frames_per_second, number_in,

@@ -36,7 +36,7 @@ Observation: float32 vector of ``n_rays + 6`` values, each in [0, 1]::
     [0, n_rays)   LIDAR ranges / lidar_range, ray k at heading + 2πk / n_rays
                   (k = 0 ahead, n_rays/4 left, n_rays/2 behind, 3·n_rays/4 right)
     n_rays + 0    left warning:  1 if changing left now is unsafe (a vehicle in the left lane
-                  near the ego, see `_side_warnings`, or no lane to the left), else 0
+                  near the ego, see `HighwayBatch._observations`, or no lane to the left), else 0
     n_rays + 1    right warning: the same on the right
     n_rays + 2    front warning: 1 if the gap to the vehicle ahead in the ego's lane is below
                   5 m + 1.5 s of the ego's speed, else 0
@@ -513,7 +513,8 @@ class HighwayBatch:
         if array.shape != (self.size,):
             raise ValueError(f"actions must hold one action per episode ({self.size}); "
                              f"got {actions!r}")
-        if array.dtype.kind in "iu" and not np.any(active & ((array < 0) | (array >= 5))):
+        if array.dtype.kind in "iu" and not np.any(
+                active & ((array < 0) | (array >= len(ACTION_NAMES)))):
             return array.astype(np.int64)
         for b in np.flatnonzero(active):   # find the culprit, and say what is allowed
             if _as_action(actions[b], len(ACTION_NAMES)) is None:
@@ -883,7 +884,6 @@ class HighwayBatch:
         # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
         # all the episodes are written in three numpy operations.
         self._same_rows = all(rows == slice(0, self.n_vehicles + 1) for rows in self._pose_rows)
-        self._pose_fields = pose_fields
         self._col_angle = layout[fields.ANGLE][0]
         self._col_x = layout[fields.POSITION][0]
 
@@ -991,7 +991,7 @@ class Highway:
 
     Every keyword of ``DEFAULTS`` can be given: ``Highway(lanes=4, vehicles=50, ...)``.
     ``render_mode`` is None or ``"ansi"`` (``render()`` then returns a text picture).
-    ``batch(size)`` makes a `HighwayBatch` of the same configuration, for stepping many
+    ``batch_of(size)`` makes a `HighwayBatch` of the same configuration, for stepping many
     episodes at once.
     """
 
@@ -1111,20 +1111,29 @@ SEED_MAX = 2**32 - 1
 
 def number_in(kind, low, high, *, above=False):
     """An argparse type: a finite `kind` (int or float) from `low` (excluded if `above`) to
-    `high`; anything else is refused with a one-line message naming the allowed range."""
+    `high`; anything else is refused with a one-line message naming the allowed range. Its
+    `accepts(value)` applies the same rule to a value read from a file (ailrs's config.json)."""
     noun = "a whole number" if kind is int else "a number"
     shown = (str if kind is int else "{:g}".format)
     allowed = f"{noun} {'>' if above else '>='} {shown(low)} and <= {shown(high)}"
+
+    def accepts(value):
+        """Whether a value (not a text), as read from a file, is allowed: of the kind (an int for
+        a whole number, never a bool) and in range (NaN never is)."""
+        whole = isinstance(value, int) and not isinstance(value, bool)
+        if not (whole or (kind is float and isinstance(value, float))):
+            return False
+        return (low < value if above else low <= value) and value <= high
 
     def parse(text):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
-        if not ((low < value if above else low <= value) and value <= high):   # NaN fails too
+        if not accepts(value):
             raise argparse.ArgumentTypeError(f"{text!r} is not {allowed}")
         return value
-    parse.allowed = allowed
+    parse.allowed, parse.accepts = allowed, accepts
     return parse
 
 

@@ -12,7 +12,7 @@ So with ``n_rays`` divisible by 4, ray ``n_rays // 4`` looks left, ``n_rays // 2
 that works here too but costs about 1 ms a scan (pymunk has no batched ray query), so the
 highway's default uses fewer rays.
 
-Two pymunk facts matter for a correct scan:
+Three pymunk facts matter for a correct scan:
 
 * The sensor must not see its own car. Give the car's shape a ``ShapeFilter`` category and pass
   that category as ``exclude``: the rays then use a filter whose mask leaves it out.

@@ -125,7 +125,6 @@ def blank(text, ids, replacement=None):
     """`text` with the regions of `ids` replaced: by the NotImplementedError line, or by
     replacement(id, k) lines (the k-th region of that id), indented like the region."""
     lines = text.splitlines(keepends=True)
-    counts = {}
     for exercise_id, first, last in reversed(regions(text)):
         if exercise_id not in ids:
             continue
@@ -135,7 +134,6 @@ def blank(text, ids, replacement=None):
         else:
             k = sum(1 for i, f, _ in regions(text) if i == exercise_id and f < first)
             body = replacement(exercise_id, k).splitlines(keepends=True)
-            counts[exercise_id] = counts.get(exercise_id, 0) + 1
         lines[first:last + 1] = [indent + line if line.strip() else line for line in body]
     return "".join(lines)
 
