@@ -203,6 +203,15 @@ def _as_action(action, n):
     return None
 
 
+def _checked_action(action):
+    """``action`` as a plain int of the action set, else ValueError listing the valid ones."""
+    a = _as_action(action, len(ACTION_NAMES))
+    if a is None:
+        valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
+        raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
+    return a
+
+
 def idm_acceleration(v, v0, gap, v_lead):
     """IDM acceleration (m/s²), vectorised: a_max [1 − (v/v₀)^δ − (s*/s)²].
 
@@ -517,9 +526,7 @@ class HighwayBatch:
                 active & ((array < 0) | (array >= len(ACTION_NAMES)))):
             return array.astype(np.int64)
         for b in np.flatnonzero(active):   # find the culprit, and say what is allowed
-            if _as_action(actions[b], len(ACTION_NAMES)) is None:
-                valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
-                raise ValueError(f"action must be one of the ints {valid}; got {actions[b]!r}")
+            _checked_action(actions[b])
         return array.astype(np.int64)
 
     # ------------------------------------------------------------------ ADAS, traffic, physics
@@ -1029,11 +1036,8 @@ class Highway:
         if self.batch.done[0]:
             raise RuntimeError("call reset() before step(), and again after an episode ends "
                                "(terminated or truncated)")
-        if _as_action(action, len(ACTION_NAMES)) is None:
-            valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
-            raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
         obs, reward, terminated, truncated, info = self.batch.step(
-            np.array([_as_action(action, len(ACTION_NAMES))]))
+            np.array([_checked_action(action)]))
         return (obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]),
                 self.batch.info_of(0, info))
 
