@@ -479,7 +479,8 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
 # its `collect` and `after_iteration`. Then the resumable training state, the experiment on the
 # highway (demonstrations, the BC baseline, evaluation, the comparison) and the command line.
 
-import errno           # noqa: E402  (the plumbing's imports live with the plumbing)
+import contextlib      # noqa: E402  (the plumbing's imports live with the plumbing)
+import errno           # noqa: E402
 import functools       # noqa: E402
 import glob            # noqa: E402
 import hashlib         # noqa: E402
@@ -488,6 +489,7 @@ import multiprocessing  # noqa: E402
 import os              # noqa: E402
 import signal          # noqa: E402
 import tempfile        # noqa: E402
+import threading       # noqa: E402
 import time            # noqa: E402
 import zipfile         # noqa: E402
 
@@ -733,7 +735,9 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
 
     Raises:
         ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
-        stopped; the last TrainState handed to `callback` is consistent.
+        stopped (a Ctrl-C or SIGTERM during their rollouts waits for them, at most
+        STOP_GRACE_SECONDS: see `_stop_signals_deferred`); the last TrainState handed to
+        `callback` is consistent.
     """
     iters = _check_int("iters", iters, 0)
     hp = _check_hyperparameters(
@@ -760,7 +764,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
             t, theta, stat, disc, rng, history = _resumed(state, config, n_actions, n_features,
                                                           iters)
         if workers > 1 and t < iters:
-            pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
+            with _stop_signals_deferred():
+                pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
         collect = functools.partial(_collect, env_instance, pool, workers, hp.max_steps, {})
         record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
         theta, stat, disc = algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc,
@@ -768,8 +773,9 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
                                         oracle=_oracle_on_floats(oracle))
     finally:
         if pool is not None:
-            pool.terminate()
-            pool.join()
+            with _stop_signals_deferred():
+                pool.terminate()
+                pool.join()
         if made_here and hasattr(env_instance, "close"):
             env_instance.close()
 
@@ -901,10 +907,67 @@ def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
     if pool is None:
         return _run_tasks(env, batches, tasks)
     rollouts = [None] * len(tasks)   # worker i runs tasks i, i + workers, i + 2 workers, ...
-    shares = pool.map(_run_tasks_in_worker, [tasks[i::workers] for i in range(workers)])
+    # PLUMBING: a Ctrl-C or SIGTERM waits for the workers to finish this iteration's rollouts,
+    # then is raised here (see `_stop_signals_deferred`); `train` then stops the pool.
+    with _stop_signals_deferred() as noted:
+        shares = pool.map_async(_run_tasks_in_worker, [tasks[i::workers] for i in range(workers)])
+        noted_at = None
+        while not shares.ready():
+            if noted and noted_at is None:
+                noted_at = time.monotonic()
+            if noted and time.monotonic() - noted_at > STOP_GRACE_SECONDS:
+                break                    # a worker is stuck: stop anyway
+            shares.wait(0.05)
+    shares = shares.get()
     for i, share in enumerate(shares):
         rollouts[i::workers] = share
     return rollouts
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_GRACE_SECONDS = 10.0   # how long a Ctrl-C or SIGTERM waits for the workers' rollouts
+
+
+@contextlib.contextmanager
+def _stop_signals_deferred():
+    """Defer Ctrl-C (SIGINT) and SIGTERM for the block: they are noted, not raised, and the
+    first one is delivered to its own handler as the block ends (KeyboardInterrupt, or
+    `highway.Terminated`). Yields the list of the signals noted so far.
+
+    Why: Python raises KeyboardInterrupt wherever the main thread happens to be. Raised while the
+    workers are sending back their rollouts, it has pool.terminate() kill a worker that may hold
+    the lock of the pool's result queue, and terminate() then waits for that lock forever
+    (CPython's Pool does so: CI hung once so). Deferred until the rollouts are in, the signal
+    stops an idle pool, which ends cleanly. (Blocking the signals with pthread_sigmask is not
+    enough: the kernel then hands them to another thread, numpy's BLAS threads for one, and
+    Python still runs the handler in the main thread.) A process forked meanwhile (a worker)
+    ignores Ctrl-C and dies of SIGTERM, as `_init_worker` then arranges for good.
+    `python tests/bench.py --signals` measures both ways. Only the main thread receives
+    signals and may set handlers: elsewhere, and where a handler was not set from Python, the
+    block runs as it is.
+    """
+    previous = {signum: signal.getsignal(signum) for signum in _STOP_SIGNALS}
+    if threading.current_thread() is not threading.main_thread() or None in previous.values():
+        yield []
+        return
+    noted, owner = [], os.getpid()
+
+    def note(signum, frame):
+        if os.getpid() == owner:
+            noted.append(signum)
+        elif signum == signal.SIGTERM:
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)
+
+    for signum in _STOP_SIGNALS:
+        signal.signal(signum, note)
+    try:
+        yield noted
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if noted:
+            signal.raise_signal(noted[0])
 
 
 def _init_worker(env):

@@ -5,13 +5,16 @@ Exit codes: 0 done, 1 the file system (or training) failed, 2 a bad argument or 
 Ctrl-C, 143 SIGTERM.
 """
 
+import functools
 import json
+import multiprocessing
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
+import traceback
 import tracemalloc
 import zipfile
 from pathlib import Path
@@ -23,6 +26,7 @@ import ailrs
 import expert
 from expert import Expert, record, save
 from highway import Highway
+from toy_env import ToyEnv, expert_demos
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-episodes", "2",
@@ -320,6 +324,48 @@ def test_ctrl_c_while_watching_is_one_line(script, args):
     _, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "Traceback" not in stderr
     assert stderr.strip().splitlines() == [f"{script}: interrupted"]
+
+
+class SignallingEnv(ToyEnv):
+    """ToyEnv whose steps take 20 ms in a worker process, where the first step of all sends the
+    parent a Ctrl-C and each episode's end leaves a file in `folder`."""
+
+    def __init__(self, folder):
+        super().__init__(episode_length=20)
+        self.folder = Path(folder)
+
+    def step(self, action):
+        in_worker = multiprocessing.parent_process() is not None
+        if in_worker and self._t == 0:
+            try:
+                (self.folder / "sent").touch(exist_ok=False)
+                os.kill(os.getppid(), signal.SIGINT)
+            except FileExistsError:
+                pass
+        if in_worker:
+            time.sleep(0.02)
+        result = super().step(action)
+        if in_worker and result[3]:
+            (self.folder / f"ended-{os.getpid()}").touch()
+        return result
+
+
+def test_ctrl_c_during_the_workers_rollouts_waits_for_them_then_stops_the_pool(tmp_path):
+    # Raised at once, the KeyboardInterrupt would have pool.terminate() kill workers that may be
+    # sending back their rollouts, which can hang it forever (CI did once). It must wait for the
+    # rollouts (both workers' episodes ended), come out of our code, not the pool's, and leave
+    # no worker behind.
+    with pytest.raises(KeyboardInterrupt) as caught:
+        ailrs.train(functools.partial(SignallingEnv, tmp_path), expert_demos(2), iters=5,
+                    n_directions=1, top_k=1, workers=2, seed=0)
+    assert (tmp_path / "sent").exists()
+    assert len(list(tmp_path.glob("ended-*"))) == 2
+    frames = traceback.extract_tb(caught.value.__traceback__)
+    assert [frame.name for frame in frames if frame.filename == ailrs.__file__][-1] == \
+        "_stop_signals_deferred"
+    assert not [frame for frame in frames if "multiprocessing" in frame.filename
+                or frame.filename.endswith("threading.py")]
+    assert multiprocessing.active_children() == []
 
 
 def test_sigterm_during_training_keeps_the_checkpoint(tmp_path):
