@@ -6,6 +6,8 @@
     python tests/bench.py --sweep search         # AILRS settings: agreement, speed, collisions (slow)
     python tests/bench.py --sweep discriminator  # a second round
     python tests/bench.py --dagger               # what agreement the linear policy class can reach
+    python tests/bench.py --signals 300          # Ctrl-C at random moments of training with 2
+                                                 # workers: how many stops hang (slow)
 
 Each speed is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process; a batch counts the steps of all
@@ -180,6 +182,87 @@ def dagger(rounds=8, episodes=20):
               f"collisions/100 {100 * held_out['collision'].mean():.0f}", flush=True)
 
 
+def _signals_child(mode):
+    """--signals' child: train the experiment's highway with 2 workers again and again, each
+    time until a Ctrl-C; print "go" as a run starts and "stopped" as its KeyboardInterrupt
+    arrives. mode "plain" trains as ailrs did before it deferred the signals."""
+    import contextlib
+    import faulthandler
+    import signal
+
+    import ailrs
+    from expert import Expert, record
+    if mode == "plain":
+        ailrs._stop_signals_deferred = contextlib.nullcontext
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung stop: where it hangs
+    config = ailrs.Config()
+    env = ailrs.make_highway(config)
+    demos = record(env, Expert.for_env(env), 2, seed=0)
+    while True:
+        print("go", flush=True)
+        try:
+            ailrs.train(ailrs.highway_maker(config), (demos.observations, demos.actions),
+                        workers=2, **{**ailrs.train_arguments(config, None), "iters": 10 ** 6})
+        except KeyboardInterrupt:
+            print("stopped", flush=True)
+
+
+def signals(trials, mode, seed=0, patience=30.0):
+    """Send `trials` Ctrl-C's (SIGINT), each a uniform 0.05-1.0 s after a run started, to a
+    child training with 2 workers; a stop that takes longer than `patience` seconds counts as
+    hung (the child is then killed and restarted). Prints the count and the stop times."""
+    import os
+    import random
+    import signal
+    import subprocess
+    import threading
+    rng = random.Random(seed)
+    child, lines = None, None
+    stops, hung = [], 0
+    for trial in range(trials):
+        if child is None:
+            child = subprocess.Popen([sys.executable, __file__, "--signals-child", mode],
+                                     stdout=subprocess.PIPE, text=True, start_new_session=True)
+            lines = _line_reader(child.stdout, threading)
+        if lines.get(timeout=120) != "go":
+            raise SystemExit("tests/bench.py: the --signals child did not start a run")
+        time.sleep(rng.uniform(0.05, 1.0))
+        sent = time.perf_counter()
+        child.send_signal(signal.SIGINT)
+        try:
+            assert lines.get(timeout=patience) == "stopped"
+            stops.append(time.perf_counter() - sent)
+        except Exception:                      # queue.Empty: no "stopped" within patience
+            if child.poll() is not None:
+                raise SystemExit(f"tests/bench.py: the --signals child ended ({child.returncode})")
+            hung += 1
+            print(f"trial {trial}: hung; the child's threads:", file=sys.stderr, flush=True)
+            child.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
+            child = None
+    if child is not None:
+        os.killpg(child.pid, signal.SIGKILL)
+        child.wait()
+    stops = np.array(stops) if stops else np.zeros(1)
+    print(f"{mode:8s} {trials} Ctrl-C's: {hung} hung (no stop within {patience:.0f} s); "
+          f"stop took median {np.median(stops):.3f} s, 99th percentile "
+          f"{np.percentile(stops, 99):.3f} s, max {stops.max():.3f} s", flush=True)
+
+
+def _line_reader(stream, threading):
+    """A queue of a text stream's lines (without newline), filled by a daemon thread."""
+    import queue
+    lines = queue.Queue()
+
+    def pump():
+        for line in stream:
+            lines.put(line.rstrip("\n"))
+    threading.Thread(target=pump, daemon=True).start()
+    return lines
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5000, help="decision steps a run")
@@ -191,7 +274,21 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                         help="the training seeds of every --sweep setting")
     parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
+    parser.add_argument("--signals", type=int, metavar="TRIALS",
+                        help="Ctrl-C at random moments of training, as ailrs handles it and as it "
+                             "did before deferring the signals (slow)")
+    parser.add_argument("--signals-modes", nargs="+", choices=["deferred", "plain"],
+                        default=["deferred", "plain"], help="which ways --signals measures")
+    parser.add_argument("--signals-child", choices=["deferred", "plain"], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.signals_child:
+        _signals_child(args.signals_child)
+    if args.signals is not None:
+        if args.signals < 1:
+            parser.exit(2, "tests/bench.py: --signals must be >= 1\n")
+        for mode in args.signals_modes:
+            signals(args.signals, mode)
+        return 0
     if args.dagger:
         dagger()
         return 0
