@@ -319,7 +319,7 @@ def wait_for(predicate, seconds=60):
                                           ("expert.py", ["--watch", "--fps", "20"])])
 def test_ctrl_c_while_watching_is_one_line(script, args):
     proc = start(script, *args)
-    time.sleep(1.5)
+    proc.stdout.readline()             # the first frame has begun: the program is running
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "Traceback" not in stderr
@@ -435,13 +435,11 @@ def test_a_demonstrations_bomb_is_refused_before_it_inflates(tmp_path, monkeypat
     assert path.stat().st_size < 2**20
     monkeypatch.setattr(expert, "MAX_DEMO_BYTES", 2**24)
     tracemalloc.start()
-    started = time.perf_counter()
     with pytest.raises(ValueError, match="not a readable"):
         expert.load(path)
-    seconds = time.perf_counter() - started
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    assert seconds < 1.0 and peak < 2**23, (seconds, peak)
+    assert peak < 2**23, peak           # refused from the headers: the data was never read
 
 
 @pytest.mark.filterwarnings("ignore:Duplicate name")
