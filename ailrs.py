@@ -19,8 +19,9 @@ The file reads top to bottom in two parts:
    experiment imports `highway` and `expert`, and only where it needs them.
 
 Every departure from the paper is marked where it happens, by a comment that opens with the
-words "Departure from the paper", and listed in the README. Every random draw comes from one np.random.Generator made from one seed, so the
-same seed gives the same result, with any number of worker processes.
+words "Departure from the paper", and listed in the README. Every random draw comes from one
+np.random.Generator made from one seed, so the same seed gives the same result, with any number
+of worker processes.
 """
 
 import dataclasses
@@ -610,10 +611,7 @@ def _check_policy(theta, mu, sigma):
 
 def _check_ars_update(theta, deltas, r_plus, r_minus, step_size, top_k):
     """The arguments of `ars_update`, checked and converted."""
-    theta = np.asarray(theta, dtype=np.float64)
-    if theta.ndim != 2:
-        raise ValueError(f"theta must be a 2-D array (p, n); got shape {theta.shape}")
-    theta = _check_array("theta", theta, theta.shape)
+    theta = _check_matrix("theta", theta)
     deltas = _check_array("deltas", deltas, (None,) + theta.shape)
     n_directions = deltas.shape[0]
     if n_directions < 1:
@@ -824,12 +822,16 @@ def _oracle_on_floats(oracle):
     return on_floats
 
 
+def _differing_keys(config, other):
+    """The sorted keys whose values differ between two config dicts (one may lack a key)."""
+    return sorted(key for key in set(config) | set(other) if config.get(key) != other.get(key))
+
+
 def _resumed(state, config, n_actions, n_features, iters):
     """(t, theta, stat, disc, rng, history) to continue from a TrainState, which is not changed."""
     if not isinstance(state, TrainState):
         raise ValueError(f"state must be a TrainState or None; got {type(state).__name__}")
-    differing = sorted(key for key in set(config) | set(state.config)
-                       if config.get(key) != state.config.get(key))
+    differing = _differing_keys(config, state.config)
     if differing:
         raise ValueError(f"state comes from a run with other hyperparameters: {differing} "
                          "differ; resume with the same ones")
@@ -911,13 +913,9 @@ def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
     # then is raised here (see `_stop_signals_deferred`); `train` then stops the pool.
     with _stop_signals_deferred() as noted:
         shares = pool.map_async(_run_tasks_in_worker, [tasks[i::workers] for i in range(workers)])
-        noted_at = None
-        while not shares.ready():
-            if noted and noted_at is None:
-                noted_at = time.monotonic()
-            if noted and time.monotonic() - noted_at > STOP_GRACE_SECONDS:
-                break                    # a worker is stuck: stop anyway
+        while not (shares.ready() or noted):
             shares.wait(0.05)
+        shares.wait(STOP_GRACE_SECONDS)   # after a signal, at most this long (a worker is stuck)
     shares = shares.get()
     for i, share in enumerate(shares):
         rollouts[i::workers] = share
@@ -1228,11 +1226,9 @@ def _stat_from_arrays(count, mean, m2):
 
 def _disc_from_arrays(weights, bias, l2, loss):
     """A Discriminator from its saved weights, bias, l2 and loss; bad values: ValueError."""
-    weights = np.asarray(weights, dtype=np.float64)
-    if weights.ndim != 2:
-        raise ValueError(f"weights must be a 2-D array (p, n); got shape {weights.shape}")
+    weights = _check_matrix("weights", weights)
     disc = Discriminator(weights.shape[0], weights.shape[1], l2=float(np.asarray(l2)), loss=loss)
-    disc.weights = _check_array("weights", weights, weights.shape).copy()
+    disc.weights = weights.copy()
     disc.bias = _check_array("bias", bias, (weights.shape[0],)).copy()
     return disc
 
@@ -1263,10 +1259,7 @@ def load_state(path):
         iteration = arrays["iteration"]
         if iteration.shape != () or not np.issubdtype(iteration.dtype, np.integer) or iteration < 0:
             raise ValueError("iteration must be an integer scalar >= 0")
-        theta = np.asarray(arrays["theta"], dtype=np.float64)
-        if theta.ndim != 2:
-            raise ValueError(f"theta must be 2-D; got shape {theta.shape}")
-        theta = _check_array("theta", theta, theta.shape)
+        theta = _check_matrix("theta", arrays["theta"])
         stat = _stat_from_arrays(arrays["stat_count"], arrays["stat_mean"], arrays["stat_m2"])
         if not isinstance(texts["config"], dict):
             raise ValueError("config must be a dict")
@@ -1907,17 +1900,17 @@ def plan_resume(folder, given, demos_path):
         raise ValueError(f"{folder}: demos.npz, the demonstrations the run trained on, is "
                          "missing; it cannot be resumed faithfully without them")
     demos = _load_demos(demos_file, config)
+    digest = demos_digest(demos)
     if demos_path is not None:
         other = _load_demos(demos_path, config) if os.path.isfile(demos_path) else None
-        if other is None or demos_digest(other) != demos_digest(demos):
+        if other is None or demos_digest(other) != digest:
             raise ValueError(f"--demos {demos_path!r} are not the demonstrations {folder} "
                              "trained on (its demos.npz); resume without --demos")
     expected = dict(dataclasses.asdict(_check_hyperparameters(**{
         k: v for k, v in train_arguments(config, None).items() if k not in ("iters", "oracle")},
         max_steps=None)),
-        demos_sha256=demos_digest(demos))
-    differing = sorted(k for k in set(expected) | set(state.config)
-                       if expected.get(k) != state.config.get(k))
+        demos_sha256=digest)
+    differing = _differing_keys(expected, state.config)
     if differing:
         raise ValueError(f"{folder}: state.npz comes from other settings than config.json "
                          f"({differing} differ)")
