@@ -385,7 +385,7 @@ class HighwayBatch:
         self.progress[b] = 1.0
         self.v[b] = v0
         self.heading[b] = 0.0
-        self.y[b] = self._lateral_position()[b]
+        self.y[b] = self._lateral_position(b)
 
         self.steps[b], self.time[b], self.start_x[b] = 0, 0.0, 0.0
         for counter in self.counters.values():
@@ -576,16 +576,17 @@ class HighwayBatch:
         self.y = y if everyone else np.where(keep, self.y, y)
         self.time = self.time + dt if everyone else np.where(running, self.time + dt, self.time)
 
-    def _lateral_position(self):
+    def _lateral_position(self, rows=slice(None)):
+        """Each vehicle's y in episodes `rows` (an index, indices or, by default, all)."""
         w = self.lane_width
-        y_from = (self.lane_from + 0.5) * w
-        y_to = (self.lane_to + 0.5) * w
-        return y_from + (y_to - y_from) * smoothstep(self.progress)
+        y_from = (self.lane_from[rows] + 0.5) * w
+        y_to = (self.lane_to[rows] + 0.5) * w
+        return y_from + (y_to - y_from) * smoothstep(self.progress[rows])
 
-    def _occupancy(self):
-        """Bit mask of the lanes each vehicle occupies: its lane, and during a lane change
-        also the lane it is moving to (bit k set = lane k)."""
-        return (1 << self.lane_from) | (1 << self.lane_to)
+    def _occupancy(self, rows=slice(None)):
+        """Bit mask of the lanes each vehicle occupies, in episodes `rows` (default all): its
+        lane, and during a lane change also the lane it is moving to (bit k set = lane k)."""
+        return (1 << self.lane_from[rows]) | (1 << self.lane_to[rows])
 
     def _find_leaders(self, rows=None):
         """Find each vehicle's leader in episodes `rows` (None: all): the nearest vehicle ahead
@@ -599,7 +600,7 @@ class HighwayBatch:
         if rows is not None and len(rows) == 0:
             return
         everyone = rows is None or len(rows) == self.size
-        occ = self._occupancy() if everyone else self._occupancy()[rows]
+        occ = self._occupancy() if everyone else self._occupancy(rows)
         x = self.x if everyone else self.x[rows]
         dx = x[:, None, :] - x[:, :, None]  # dx[b, i, j] = x_j − x_i
         dx[((occ[:, None, :] & occ[:, :, None]) == 0) | (dx <= 0.0)] = np.inf
@@ -644,7 +645,7 @@ class HighwayBatch:
         target = np.concatenate([lane_from - 1, lane_from + 1], axis=1)
         me = np.concatenate([self._index, self._index])
         ok = np.tile(idle, 2) & (target >= 0) & (target < self.lanes)
-        occ = (1 << lane_from) | (1 << lane_to)
+        occ = self._occupancy(rows)
         in_target = ((occ[:, None, :] >> np.maximum(target, 0)[:, :, None]) & 1) == 1
         dx = x[:, None, :] - x[:, me][:, :, None]  # dx[b, r, j] = x_j − x_(vehicle of row r)
         ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
@@ -691,12 +692,12 @@ class HighwayBatch:
                         self.v[b, i] = self.v0[b, i]
                         break
                 # No free lane: the vehicle stays where it is and is tried again next step.
-            self.y[b] = self._lateral_position()[b]
+            self.y[b] = self._lateral_position(b)
 
     # ------------------------------------------------------------------ the observation
-    def _ego_lanes(self):
-        """The lane that holds each ego's centre, (B,)."""
-        lanes = (self.y[:, 0] // self.lane_width).astype(np.int64)
+    def _ego_lanes(self, rows=slice(None)):
+        """The lane that holds each ego's centre, in episodes `rows` (default all)."""
+        lanes = (self.y[rows, 0] // self.lane_width).astype(np.int64)
         return np.minimum(np.maximum(lanes, 0), self.lanes - 1)
 
     def _observations(self, rows):
@@ -708,13 +709,10 @@ class HighwayBatch:
                                       np.stack([self.x[rows, 0], self.y[rows, 0]], axis=1),
                                       self.heading[rows, 0], exclude=CAT_EGO)
         obs[:, :-6] = ranges / r
-        everyone = len(rows) == self.size
-        x, y, v = (self.x, self.y, self.v) if everyone else (self.x[rows], self.y[rows], self.v[rows])
-        lane_from, lane_to = ((self.lane_from, self.lane_to) if everyone
-                              else (self.lane_from[rows], self.lane_to[rows]))
-        lane = np.minimum(np.maximum((y[:, 0] // self.lane_width).astype(np.int64), 0),
-                          self.lanes - 1)          # the lane that holds the ego's centre
-        occ = ((1 << lane_from) | (1 << lane_to))[:, 1:]
+        which = slice(None) if len(rows) == self.size else rows   # all: no copies
+        x, v = self.x[which], self.v[which]
+        lane = self._ego_lanes(which)            # the lane that holds the ego's centre
+        occ = self._occupancy(which)[:, 1:]
         dx = x[:, 1:] - x[:, :1]
         # The vehicle ahead in the ego's lane: bumper gap and speed.
         ahead = np.where(((occ >> lane[:, None]) & 1 == 1) & (dx > 0.0), dx, np.inf)
@@ -761,7 +759,7 @@ class HighwayBatch:
         info = {key: value[rows] for key, value in terms.items()}
         info.update({key: value[rows].copy() for key, value in self.counters.items()})
         info.update(speed=self.v[rows, 0] / KMH, set_speed=self.v0[rows, 0] / KMH,
-                    lane=self._ego_lanes()[rows], distance=self.x[rows, 0] - self.start_x[rows],
+                    lane=self._ego_lanes(rows), distance=self.x[rows, 0] - self.start_x[rows],
                     time=self.time[rows].copy())
         return info
 
@@ -891,6 +889,7 @@ class HighwayBatch:
         # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
         # all the episodes are written in three numpy operations.
         self._same_rows = all(rows == slice(0, self.n_vehicles + 1) for rows in self._pose_rows)
+        self._set_poses = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
         self._col_angle = layout[fields.ANGLE][0]
         self._col_x = layout[fields.POSITION][0]
 
@@ -905,6 +904,8 @@ class HighwayBatch:
         cached bounding box (the LIDAR queries use them) and runs pymunk's collision
         detection, which calls `_on_touch` if the ego now touches another vehicle.
         """
+        if len(episodes) == 0:
+            return
         if self._same_rows:   # the vehicles are the first rows (the rails' static body follows)
             n = self.n_vehicles + 1
             self._pose[:, :n, self._col_x] = self.x
@@ -913,7 +914,6 @@ class HighwayBatch:
         # The C calls pymunk.batch.set_space_bodies and Space.step make, made directly: the
         # Python wrappers around them cost more than chipmunk's work here (no body is ever
         # added, removed or given a post-step callback, which is all the wrappers add).
-        set_poses = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
         for b in episodes:
             if not self._same_rows:
                 rows = self._pose_rows[b]
@@ -922,7 +922,7 @@ class HighwayBatch:
                 self._pose[b, rows, self._col_angle] = self.heading[b]
             buffer, records = self._pose_buffers[b]
             size, buffer._float_arr.num = buffer._float_arr.num, 0   # read from the start
-            lib.cpSpaceEachBody(self.spaces[b]._space, set_poses, records)
+            lib.cpSpaceEachBody(self.spaces[b]._space, self._set_poses, records)
             buffer._float_arr.num = size
             lib.cpSpaceStep(self.spaces[b]._space, self.dt)
 
