@@ -250,6 +250,7 @@ def run_episodes(env, policy, seeds):
     batch = env.batch_of(len(seeds))
     obs, _ = batch.reset(seeds=list(seeds))
     observations, actions, infos, rewards = [], [], [], []
+    lengths = np.zeros(len(seeds), dtype=np.int64)   # an ended episode stays ended
     act_batch = getattr(policy, "act_batch", None)
     while not batch.done.all():
         running = ~batch.done
@@ -260,15 +261,17 @@ def run_episodes(env, policy, seeds):
         observations.append(obs)
         actions.append(action)
         obs, reward, _, _, info = batch.step(action)
-        infos.append((running, info))
+        infos.append(info)
         rewards.append(reward)
+        lengths += running
+    observations, actions, rewards = (np.stack(observations, axis=1), np.stack(actions, axis=1),
+                                      np.stack(rewards, axis=1))    # (B, steps, ...)
     episodes = []
-    for b in range(len(seeds)):
-        steps = [t for t, (running, _) in enumerate(infos) if running[b]]
-        episode_infos = [batch.info_of(b, infos[t][1]) for t in steps]
-        episodes.append((np.array([observations[t][b] for t in steps], dtype=np.float32),
-                         np.array([actions[t][b] for t in steps], dtype=np.int64),
-                         episode_metrics(episode_infos, [float(rewards[t][b]) for t in steps])))
+    for b, length in enumerate(lengths):
+        episode_infos = [batch.info_of(b, info) for info in infos[:length]]
+        episodes.append((observations[b, :length].astype(np.float32),
+                         actions[b, :length].astype(np.int64),
+                         episode_metrics(episode_infos, [float(r) for r in rewards[b, :length]])))
     return episodes
 
 
@@ -430,8 +433,11 @@ def load(path, env=None):
     try:
         with np.load(path, allow_pickle=False) as f:   # a .npz reads each array when asked
             meta = json.loads(str(f["meta"]))
+            if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT:
+                raise ValueError(f"{path!r}: not a {DEMOS_FORMAT} file (format "
+                                 f"{meta.get('format') if isinstance(meta, dict) else None!r})")
             lengths = _read_lengths(path, f, headers)
-            layout = meta.get("observation_layout", []) if isinstance(meta, dict) else []
+            layout = meta.get("observation_layout", [])
             _check_declared_shapes(path, headers, int(lengths.sum()), len(lengths), len(layout))
             raw = {k: f[k] for k in required if k != "meta"}
     except json.JSONDecodeError:
@@ -439,9 +445,6 @@ def load(path, env=None):
     except (OSError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path!r} is not a readable demonstrations .npz ({type(e).__name__}: "
                          f"{e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT:
-        raise ValueError(f"{path!r}: not a {DEMOS_FORMAT} file (format "
-                         f"{meta.get('format') if isinstance(meta, dict) else None!r})")
     if meta.get("digest") != _arrays_digest(raw):
         raise ValueError(f"{path!r}: arrays do not match their recorded SHA-256 digest "
                          "(the file is corrupted or was edited)")
@@ -481,9 +484,6 @@ def _read_lengths(path, f, headers):
 
 def _check_declared_shapes(path, headers, steps, episodes, width):
     """Every array's declared shape against the episode lengths and the recorded layout."""
-    expected = {"observations": (steps, width), "actions": (steps,)}
-    expected.update({key: (episodes,) for key in
-                     ("seeds", "collided", *(f"metric_{k}" for k in METRICS))})
     observed = headers["observations"][0]
     if len(observed) != 2 or observed[1] != width:
         raise ValueError(f"{path!r}: observations have shape {observed}, expected "
@@ -491,6 +491,9 @@ def _check_declared_shapes(path, headers, steps, episodes, width):
     if observed[0] != steps:
         raise ValueError(f"{path!r}: episode lengths do not add up to the {observed[0]} "
                          f"observations (they sum to {steps})")
+    expected = {"actions": (steps,)}
+    expected.update({key: (episodes,) for key in
+                     ("seeds", "collided", *(f"metric_{k}" for k in METRICS))})
     for key, shape in expected.items():
         if headers[key][0] != shape:
             what = "one per episode" if shape == (episodes,) else "one per observation"

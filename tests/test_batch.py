@@ -139,6 +139,23 @@ def test_rollout_batch_equals_rollout():
                                                                  want.length, want.last_info)
 
 
+def test_run_episodes_equals_run_episode():
+    # `evaluate` scores every policy with expert.run_episodes (a batch); each episode must be the
+    # one expert.run_episode gives, for a policy with act_batch and for a plain callable.
+    from expert import Expert, run_episode, run_episodes
+    env = Highway(**SMALL)
+    rng = np.random.default_rng(4)
+    linear = ailrs.LinearPolicy(rng.standard_normal((5, 14)), rng.uniform(0, 1, 14),
+                                rng.uniform(0.01, 0.2, 14))
+    seeds = [7, 8, 9, 10]
+    for policy, one in ((Expert.for_env(env), None), (linear, linear.act)):
+        for seed, (obs, actions, metrics) in zip(seeds, run_episodes(env, policy, seeds)):
+            want_obs, want_actions, want_metrics = run_episode(env, one or policy, seed)
+            np.testing.assert_array_equal(obs, want_obs)
+            np.testing.assert_array_equal(actions, want_actions)
+            assert metrics == want_metrics
+
+
 def test_batched_training_equals_one_by_one_and_any_workers():
     env = Highway(**SMALL)
     from expert import Expert, record
