@@ -215,7 +215,6 @@ def signals(trials, mode, seed=0, patience=30.0):
     import random
     import signal
     import subprocess
-    import threading
     rng = random.Random(seed)
     child, lines = None, None
     stops, hung = [], 0
@@ -223,7 +222,7 @@ def signals(trials, mode, seed=0, patience=30.0):
         if child is None:
             child = subprocess.Popen([sys.executable, __file__, "--signals-child", mode],
                                      stdout=subprocess.PIPE, text=True, start_new_session=True)
-            lines = _line_reader(child.stdout, threading)
+            lines = _line_reader(child.stdout)
         if lines.get(timeout=120) != "go":
             raise SystemExit("tests/bench.py: the --signals child did not start a run")
         time.sleep(rng.uniform(0.05, 1.0))
@@ -251,9 +250,10 @@ def signals(trials, mode, seed=0, patience=30.0):
           f"{np.percentile(stops, 99):.3f} s, max {stops.max():.3f} s", flush=True)
 
 
-def _line_reader(stream, threading):
+def _line_reader(stream):
     """A queue of a text stream's lines (without newline), filled by a daemon thread."""
     import queue
+    import threading
     lines = queue.Queue()
 
     def pump():

@@ -100,7 +100,7 @@ def ars_update_by_loops(theta, deltas, r_plus, r_minus, step_size, top_k):
 def test_ars_update_against_a_plain_loop_reference():
     rng = np.random.default_rng(11)
     for _ in range(50):
-        n, k = int(rng.integers(1, 9)), 0
+        n = int(rng.integers(1, 9))
         k = int(rng.integers(1, n + 1))
         theta = rng.normal(size=(3, 4))
         deltas = rng.normal(size=(n, 3, 4))

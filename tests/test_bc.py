@@ -81,17 +81,19 @@ def batch_oracle(states):
 
 
 def dagger_by_hand(env, demos, rounds, episodes, bc_steps, seed_base):
-    """DAgger written out plainly: fit, run, label with the expert, aggregate."""
+    """DAgger written out plainly: fit, run, label with the expert, aggregate. Returns each
+    round's theta and the number of pairs it was fitted on."""
     states, actions = np.asarray(demos[0], dtype=float), np.asarray(demos[1])
-    thetas = []
+    thetas, fitted_on = [], []
     for r in range(rounds):
+        fitted_on.append(len(actions))
         policy = ailrs.LinearPolicy(*ailrs.fit_bc(states, actions, 3, steps=bc_steps))
         thetas.append(policy.theta)
         for i in range(episodes):
             visited = ailrs.rollout(env, policy, seed=seed_base + r * episodes + i).observations
             states = np.concatenate([states, visited])
             actions = np.concatenate([actions, batch_oracle(visited)])
-    return thetas, len(actions)
+    return thetas, fitted_on
 
 
 def test_dagger_against_a_plain_reference():
@@ -99,8 +101,8 @@ def test_dagger_against_a_plain_reference():
     env = ToyEnv(max_mistakes=3)
     policies, pairs = ailrs.dagger(env, batch_oracle, demos, rounds=3, episodes=4, bc_steps=30,
                                    seed_base=500)
-    want, total = dagger_by_hand(ToyEnv(max_mistakes=3), demos, 3, 4, 30, 500)
-    assert len(policies) == 3 and pairs[0] == len(demos[1])
+    want, fitted_on = dagger_by_hand(ToyEnv(max_mistakes=3), demos, 3, 4, 30, 500)
+    assert len(policies) == 3 and pairs[0] == len(demos[1]) and pairs == fitted_on
     for policy, theta in zip(policies, want):
         np.testing.assert_array_equal(policy.theta, theta)
     # round 0 is behaviour cloning on the demonstrations alone
