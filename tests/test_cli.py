@@ -1,10 +1,9 @@
-"""`python ailrs.py` end to end on a tiny budget: run folder, resume, Ctrl-C, workers, bad input."""
+"""`python ailrs.py` end to end on a tiny budget: run folder, resume, workers, bad input (Ctrl-C
+and SIGTERM during training: test_faults.py)."""
 
 import json
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -91,36 +90,6 @@ def test_workers_2_equals_workers_1(tiny_run, tmp_path):
     r = run("--iters", "3", "--workers", "2", "--out", str(other), *TINY)
     assert r.returncode == 0, r.stderr
     np.testing.assert_array_equal(theta_of(other), theta_of(folder))
-
-
-def test_ctrl_c_keeps_the_checkpoint_and_resumes_identically(tmp_path):
-    folder = tmp_path / "interrupted"
-    proc = subprocess.Popen([sys.executable, "ailrs.py", "--iters", "2000", "--workers", "2",
-                             "--out", str(folder), *TINY], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    progress = folder / "progress.csv"
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        if progress.exists() and len(progress.read_text().splitlines()) >= 4:
-            break
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 130, stderr
-    assert "interrupted after" in stdout and "--resume" in stdout
-    assert "Traceback" not in stderr
-    assert "Normalized number of lane changes" in stdout  # the table so far
-    done = ailrs.load_state(folder / "state.npz").iteration
-    assert done >= 3
-    results = json.loads((folder / "results.json").read_text())
-    assert results["iteration"] == done and not results["finished"]
-    assert f"after {done} of 2000 iterations (training did not finish)" in stdout
-    r = run("--resume", str(folder), "--iters", str(done + 1))
-    assert r.returncode == 0, r.stderr
-    straight = tmp_path / "straight"
-    r = run("--iters", str(done + 1), "--workers", "1", "--out", str(straight), *TINY)
-    assert r.returncode == 0, r.stderr
-    np.testing.assert_array_equal(theta_of(folder), theta_of(straight))
 
 
 def test_eval_and_watch_a_saved_run(tiny_run):

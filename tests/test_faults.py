@@ -368,19 +368,25 @@ def test_ctrl_c_during_the_workers_rollouts_waits_for_them_then_stops_the_pool(t
     assert multiprocessing.active_children() == []
 
 
-def test_sigterm_during_training_keeps_the_checkpoint(tmp_path):
-    folder = tmp_path / "terminated"
+@pytest.mark.parametrize("signum, code, ending", [(signal.SIGINT, 130, "interrupted"),
+                                                    (signal.SIGTERM, 143, "terminated")])
+def test_a_signal_during_training_keeps_the_checkpoint(tmp_path, signum, code, ending):
+    # Ctrl-C or SIGTERM while 2 workers train: the last checkpoint stays, the table so far is
+    # printed and saved as unfinished, nothing goes to stderr, and the run resumes bit for bit.
+    folder = tmp_path / ending
     proc = start("ailrs.py", "--iters", 2000, "--workers", 2, "--out", folder, *TINY)
     progress = folder / "progress.csv"
     assert wait_for(lambda: progress.exists() and len(progress.read_text().splitlines()) >= 4)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signum)
     stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 143, stderr
-    assert stderr == "" and "terminated after" in stdout and "--resume" in stdout
+    assert proc.returncode == code, stderr
+    assert stderr == "" and f"{ending} after" in stdout and "--resume" in stdout
+    assert "Normalized number of lane changes" in stdout  # the table so far
     done = ailrs.load_state(folder / "state.npz").iteration
+    assert done >= 3
     results = json.loads((folder / "results.json").read_text())
     assert results["iteration"] == done and not results["finished"]
-    # and the run resumes from it, bit for bit
+    assert f"after {done} of 2000 iterations (training did not finish)" in stdout
     r = run("ailrs.py", "--resume", folder, "--iters", done + 1)
     assert r.returncode == 0, r.stderr
     straight = tmp_path / "straight"
