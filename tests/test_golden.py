@@ -1,20 +1,47 @@
-"""Golden numbers: a short run's theta, mu, Sigma (and the highway's own trajectories), pinned.
+"""Golden numbers: what a short run does, pinned, so that moving code cannot change it.
 
-These tests guard refactors: moving code must change no number. The pinned values live in
-`tests/golden.json`, written once by the code as it stood before a refactor, with
+A pin has to hold on any machine, so it records the program's behaviour, not one CPU's rounding.
+numpy picks SIMD kernels by CPU (and OpenBLAS its matmul kernels), so the last bits of a float
+differ from one machine to the next; a correct program can only be pinned to a tolerance:
+
+* discrete outcomes exactly: the directions ARS keeps each iteration, the expert's actions, the
+  trained policies' actions on the demonstrations, episode lengths, lane changes, collisions,
+  states seen;
+* floats (theta, mu, Sigma, the discriminator, BC's theta, the per-iteration records, the
+  highway's observations, rewards and distances) within RTOL of their array's scale:
+  |got - pinned| <= RTOL * max|pinned|, one scale per array.
+
+RTOL sits between two measurements (`python tests/test_golden.py --diff` prints them): another
+SIMD or BLAS path moves a pinned float by at most about 1e-13 of its scale, while a one-number
+change of the program (ARS's step size by 1 in 2,500, IDM's time gap 1.5 s -> 1.51 s) moves one
+by 1e-6 or more. The README's "What holds bit for bit" has the figures.
+
+The discrete pins are safe from rounding only where no decision was a near tie, so the tests
+also check the margins: every kept direction beat every dropped one, and every pinned action
+beat the runner-up, by more than MARGIN of the scores' scale (rounding moves them by ~1e-15).
+
+On one machine the pin can be exact. `python tests/test_golden.py --here` writes
+tests/golden-here.json (not tracked), and `test_bit_for_bit_on_this_machine` then compares every
+number bit for bit, as long as the machine, Python, numpy, pymunk and the dispatch settings are
+the ones it was written with (else it is skipped): run it before a refactor, keep the test green.
+
+tests/golden.json was written once, by the code as it stood before a refactor, with
 
     python tests/test_golden.py --write
 
-Rewrite them only for a change that is *meant* to change numbers, and say so in the commit.
-Floats are stored with repr(), which round-trips float64 exactly, so the comparison is exact.
+Rewrite it only for a change that is *meant* to change numbers, and say so in the commit.
 """
 
-import hashlib
+import contextlib
+import functools
 import json
+import os
+import platform
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -23,94 +50,281 @@ import ailrs  # noqa: E402
 from toy_env import ToyEnv, expert_demos  # noqa: E402
 
 GOLDEN = Path(__file__).resolve().parent / "golden.json"
+HERE = Path(__file__).resolve().parent / "golden-here.json"
+
+RTOL = 1e-9     # a pinned float may move by this fraction of its array's scale
+MARGIN = 1e-9   # a pinned decision must have won by more than this fraction of its scores' scale
 
 # A highway small enough to train on in a second or two.
 SMALL_HIGHWAY = dict(n_rays=8, vehicles=6, episode_seconds=6.0)
+# One where the expert's demonstrations hold four of the five actions, for BC.
+BC_HIGHWAY = dict(n_rays=8, episode_seconds=20.0)
+
+# The per-iteration record's fields that a run determines (the record's "seconds" is wall time).
+HISTORY_FLOATS = ("d_expert", "d_policy", "reward_mean", "reward_max", "disc_loss", "sigma_r",
+                  "episode_length_mean", "env_return_mean", "theta_norm")
+INFO_COUNTS = ("lane_changes", "lane_change_decisions", "overtakes", "violations", "collision",
+               "lane")
 
 
-def toy_run():
-    """theta, mu, Sigma and the discriminator after 6 iterations on the toy env."""
+# ------------------------------------------------------------------ the pinned runs
+@contextlib.contextmanager
+def kept_directions(margins):
+    """Record, for each ARS update, the directions `ailrs.top_directions` keeps, and append
+    to `margins` by how much the K-th kept direction beat the best dropped one (a fraction of
+    the largest return)."""
+    kept, original = [], ailrs.top_directions
+
+    def recording(r_plus, r_minus, top_k):
+        keep = original(r_plus, r_minus, top_k)
+        best = np.maximum(r_plus, r_minus)
+        dropped = np.delete(best, keep)
+        if dropped.size:
+            margins.append((best[keep].min() - dropped.max()) / max(np.abs(best).max(), 1e-300))
+        kept.append([int(i) for i in keep])
+        return keep
+
+    ailrs.top_directions = recording
+    try:
+        yield kept
+    finally:
+        ailrs.top_directions = original
+
+
+def iteration_records(history):
+    """The history's deterministic fields, one array per field over the iterations."""
+    out = {f"history_{key}": [record[key] for record in history] for key in HISTORY_FLOATS}
+    out["history_states_seen"] = [int(record["states_seen"]) for record in history]
+    return out
+
+
+def actions_and_margins(theta, mu, sigma, observations, margins):
+    """The greedy actions of LinearPolicy(theta, mu, sigma) on `observations` (as ints), and
+    into `margins` the smallest gap between the winning score and the runner-up, as a fraction
+    of the largest score (an exact tie, as at theta = 0, is no margin at risk: skipped)."""
+    policy = ailrs.LinearPolicy(theta, mu, sigma)
+    states = np.asarray(observations, dtype=np.float64)
+    scores = np.matmul(policy._weights, states[:, :, None])[:, :, 0] - policy._offset
+    top2 = np.sort(scores, axis=1)[:, -2:]
+    gaps = top2[:, 1] - top2[:, 0]
+    scale = max(np.abs(scores).max(), 1e-300)
+    if np.any(gaps > 0):
+        margins.append(gaps[gaps > 0].min() / scale)
+    return [int(a) for a in policy.act_batch(states)]
+
+
+def _kept_once_per_iteration(kept, iterations):
+    """`top_directions` runs more than once an iteration (the update, the record); every call
+    of one iteration sees the same returns, so keep one list per iteration."""
+    per = len(kept) // iterations
+    assert per * iterations == len(kept), "top_directions ran an uneven number of times"
+    assert all(kept[i] == kept[i - i % per] for i in range(len(kept)))
+    return kept[::per]
+
+
+def toy_run(margins):
+    """theta, mu, Sigma and the discriminator after 6 iterations on the toy env, with the kept
+    directions and the records of every iteration."""
     states = []
-    policy, _ = ailrs.train(ToyEnv(max_mistakes=4), expert_demos(n_episodes=10), iters=6,
-                            n_directions=5, top_k=3, seed=11,
-                            callback=lambda state, record: states.append(state))
+    with kept_directions(margins) as kept:
+        policy, history = ailrs.train(
+            ToyEnv(max_mistakes=4), expert_demos(n_episodes=10), iters=6, n_directions=5,
+            top_k=3, seed=11, callback=lambda state, record: states.append(state))
     disc = states[-1].disc
     return {"theta": policy.theta, "mu": policy.mu, "sigma": policy.sigma,
-            "disc_weights": disc.weights, "disc_bias": disc.bias}
+            "disc_weights": disc.weights, "disc_bias": disc.bias,
+            "kept": _kept_once_per_iteration(kept, len(history)), **iteration_records(history)}
 
 
-def highway_run():
-    """theta, mu, Sigma after 3 iterations on a small highway, and BC's theta on the same
-    demonstrations."""
-    import functools
-
+def highway_run(margins):
+    """theta, mu, Sigma after 3 iterations on a small highway; its demonstrations, the kept
+    directions, the records, and the trained policy's actions on the demonstrations' states."""
     from expert import Expert, record
     from highway import Highway
 
     env = Highway(**SMALL_HIGHWAY)
     demos = record(env, Expert.for_env(env), 3, ailrs.DEMO_SEED_BASE)
-    policy, _ = ailrs.train(functools.partial(Highway, **SMALL_HIGHWAY), demos, iters=3,
-                            n_directions=4, top_k=2, seed=3)
-    bc_theta, _, _ = ailrs.fit_bc(demos.observations, demos.actions, 5, steps=50)
+    with kept_directions(margins) as kept:
+        policy, history = ailrs.train(functools.partial(Highway, **SMALL_HIGHWAY), demos,
+                                      iters=3, n_directions=4, top_k=2, seed=3)
     return {"theta": policy.theta, "mu": policy.mu, "sigma": policy.sigma,
-            "demo_actions": demos.actions.astype(np.float64), "bc_theta": bc_theta}
+            "demo_actions": [int(a) for a in demos.actions],
+            "demo_lengths": [int(n) for n in demos.lengths],
+            "demo_collided": [int(c) for c in demos.collided],
+            "kept": _kept_once_per_iteration(kept, len(history)),
+            "policy_actions": actions_and_margins(policy.theta, policy.mu, policy.sigma,
+                                                  demos.observations, margins),
+            **iteration_records(history)}
+
+
+def bc_run(margins):
+    """BC's theta, mu, Sigma after 50 steps on 3 demonstrations of a 20-second highway, and its
+    actions on their states. (The small highway's 6-second demonstrations hold one action,
+    accelerate, 36 times: on them BC's theta is 0 in exact arithmetic, and its computed value
+    is rounding alone, no pin.)"""
+    from expert import Expert, record
+    from highway import Highway
+
+    env = Highway(**BC_HIGHWAY)
+    demos = record(env, Expert.for_env(env), 3, ailrs.DEMO_SEED_BASE)
+    theta, mu, sigma = ailrs.fit_bc(demos.observations, demos.actions, 5, steps=50)
+    return {"demo_actions": [int(a) for a in demos.actions], "theta": theta, "mu": mu,
+            "sigma": sigma,
+            "actions": actions_and_margins(theta, mu, sigma, demos.observations, margins)}
 
 
 def highway_trajectories():
-    """SHA-256 of the observations and rewards of 6 episodes of random actions, per seed."""
+    """6 episodes of random actions on the default highway with 16 rays, per seed: the length,
+    each step's observation sum and reward, and the final info (counts and floats)."""
     from highway import Highway
 
     env = Highway(n_rays=16)
-    digests = {}
+    out = {}
     for seed in range(6):
         rng = np.random.default_rng(100 + seed)
         obs, _ = env.reset(seed=seed)
-        h = hashlib.sha256(obs.tobytes())
-        done = False
+        obs_sums, rewards, done = [float(obs.sum(dtype=np.float64))], [], False
         while not done:
             obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
-            h.update(obs.tobytes())
-            h.update(np.float64(reward).tobytes())
+            obs_sums.append(float(obs.sum(dtype=np.float64)))
+            rewards.append(float(reward))
             done = terminated or truncated
-        h.update(json.dumps({k: info[k] for k in sorted(info)}, sort_keys=True).encode())
-        digests[str(seed)] = h.hexdigest()
-    return digests
-
-
-def _as_lists(arrays):
-    return {k: np.asarray(v, dtype=np.float64).tolist() for k, v in arrays.items()}
+        out[str(seed)] = {
+            "steps": len(rewards), "obs_sum": obs_sums, "reward": rewards,
+            **{f"info_{k}": int(info[k]) for k in INFO_COUNTS},
+            **{f"info_{k}": float(info[k]) for k in sorted(info) if k not in INFO_COUNTS}}
+    return out
 
 
 def compute():
-    return {"toy": _as_lists(toy_run()), "highway": _as_lists(highway_run()),
+    """Every pinned number, and the decision margins of the runs that made them."""
+    margins = []
+    pins = {"toy": toy_run(margins), "highway": highway_run(margins), "bc": bc_run(margins),
             "highway_trajectories": highway_trajectories()}
+    return _plain(pins), margins
 
 
-def _golden():
-    return json.loads(GOLDEN.read_text())
+def _plain(value):
+    """JSON-able: arrays as nested lists of Python floats, ints as ints."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return np.asarray(value, dtype=np.float64).tolist()
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
 
 
-def _assert_exact(name, got, pinned):
-    for key, value in pinned.items():
-        np.testing.assert_array_equal(np.asarray(got[key], dtype=np.float64),
-                                      np.asarray(value, dtype=np.float64),
-                                      err_msg=f"{name}: {key} moved from its pinned value")
+# ------------------------------------------------------------------ comparing
+def _leaves(pins, prefix=""):
+    """(name, value) for every pinned array or number, its name the path of keys."""
+    for key, value in pins.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, f"{prefix}{key}/")
+        else:
+            yield f"{prefix}{key}", value
 
 
-def test_toy_run_is_pinned():
-    _assert_exact("toy run", toy_run(), _golden()["toy"])
+def _is_exact(value):
+    """Ints (and lists of ints) are discrete outcomes, compared exactly; floats are not."""
+    flat = np.asarray(value, dtype=object).ravel().tolist()
+    return all(isinstance(v, int) and not isinstance(v, bool) for v in flat)
 
 
-def test_highway_run_is_pinned():
-    _assert_exact("highway run", highway_run(), _golden()["highway"])
+def difference(got, pinned):
+    """How far `got` is from `pinned`: for discrete pins 0 (equal) or inf, for floats the
+    largest difference as a fraction of the pinned array's scale (max |pinned|)."""
+    if got is None:
+        return float("inf")
+    if _is_exact(pinned):
+        return 0.0 if got == pinned else float("inf")
+    got, pinned = np.asarray(got, dtype=np.float64), np.asarray(pinned, dtype=np.float64)
+    if got.shape != pinned.shape:
+        return float("inf")
+    scale = np.max(np.abs(pinned), initial=0.0)
+    gap = np.max(np.abs(got - pinned), initial=0.0)
+    return 0.0 if gap == 0 else gap / scale if scale > 0 else float("inf")
 
 
-def test_highway_trajectories_are_pinned():
-    assert highway_trajectories() == _golden()["highway_trajectories"]
+def moved(got, pinned, rtol):
+    """The pins that `got` misses: [(name, difference)], within `rtol` for floats."""
+    values = dict(_leaves(got))
+    return [(name, difference(values.get(name), value)) for name, value in _leaves(pinned)
+            if difference(values.get(name), value) > rtol]
+
+
+@functools.lru_cache(maxsize=1)
+def computed():
+    """The pins and margins, computed once for all the tests of this file."""
+    return compute()
+
+
+def _report(missed):
+    return "; ".join(f"{name} moved by {gap:.3g} of its scale" for name, gap in missed)
+
+
+@pytest.mark.parametrize("section", ["toy", "highway", "bc", "highway_trajectories"])
+def test_pinned_behaviour(section):
+    pinned = json.loads(GOLDEN.read_text())[section]
+    missed = moved(computed()[0][section], pinned, RTOL)
+    assert not missed, f"{section}: {_report(missed)} (RTOL {RTOL:g}, discrete pins exactly)"
+
+
+def test_pinned_decisions_were_no_near_ties():
+    margins = computed()[1]
+    assert len(margins) >= 9 + 2    # every toy and highway update, and two policies' actions
+    assert min(margins) > MARGIN, (
+        f"a pinned run decided by {min(margins):.3g} of its scale: rounding on another CPU "
+        "could flip it; pin another seed")
+
+
+def fingerprint():
+    """What the exact pin of this machine depends on."""
+    import pymunk
+
+    cpu = ""
+    with contextlib.suppress(OSError):
+        cpu = next((line.split(":", 1)[1].strip() for line in
+                    Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")), "")
+    settings = ("NPY_DISABLE_CPU_FEATURES", "NPY_ENABLE_CPU_FEATURES", "OPENBLAS_CORETYPE",
+                "OPENBLAS_NUM_THREADS", "GLIBC_TUNABLES")
+    return {"machine": platform.machine(), "cpu": cpu or platform.processor(),
+            "python": platform.python_version(), "numpy": np.__version__,
+            "pymunk": pymunk.version, **{k: os.environ.get(k, "") for k in settings}}
+
+
+def test_bit_for_bit_on_this_machine():
+    if not HERE.exists():
+        pytest.skip("no tests/golden-here.json: `python tests/test_golden.py --here` writes one")
+    here = json.loads(HERE.read_text())
+    if here["fingerprint"] != fingerprint():
+        pytest.skip("tests/golden-here.json was written on another machine or setup")
+    missed = moved(computed()[0], here["pins"], 0.0)
+    assert not missed, f"not bit for bit: {_report(missed)}"
+
+
+def _print_differences(pinned):
+    got, margins = compute()
+    for name, value in _leaves(pinned):
+        gap = difference(dict(_leaves(got)).get(name), value)
+        kind = "exact" if _is_exact(value) else "float"
+        print(f"{name:48s} {kind}  {'differs' if gap == float('inf') else f'{gap:.3g}'}")
+    print(f"smallest decision margin: {min(margins):.3g} of its scale")
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--write"]:
-        raise SystemExit("usage: python tests/test_golden.py --write   (rewrites tests/golden.json)")
-    GOLDEN.write_text(json.dumps(compute(), indent=1) + "\n")
-    print(f"wrote {GOLDEN}")
+    usage = ("usage: python tests/test_golden.py --write | --here | --diff\n"
+             "  --write  rewrite tests/golden.json (only for a change meant to change numbers)\n"
+             "  --here   write tests/golden-here.json, this machine's bit-for-bit pin\n"
+             "  --diff   print how far each pin of tests/golden.json moved (fraction of scale)")
+    if sys.argv[1:] == ["--write"]:
+        GOLDEN.write_text(json.dumps(compute()[0], indent=1) + "\n")
+        print(f"wrote {GOLDEN}")
+    elif sys.argv[1:] == ["--here"]:
+        HERE.write_text(json.dumps({"fingerprint": fingerprint(), "pins": compute()[0]}) + "\n")
+        print(f"wrote {HERE}")
+    elif sys.argv[1:] == ["--diff"]:
+        _print_differences(json.loads(GOLDEN.read_text()))
+    else:
+        raise SystemExit(usage)
