@@ -83,10 +83,13 @@ import time
 
 import numpy as np
 import pymunk
-import pymunk.batch
-from pymunk._chipmunk_cffi import ffi, lib
 
 from lidar import Lidar
+
+try:
+    import pymunk.batch
+except ImportError:   # a pymunk before 7.0: `pymunk_problem` says which versions work
+    pass
 
 KEEP, ACCELERATE, DECELERATE, LEFT, RIGHT = 0, 1, 2, 3, 4
 ACTION_NAMES = ("keep", "accelerate", "decelerate", "left", "right")
@@ -234,6 +237,30 @@ def smoothstep(p):
     return p * p * (3.0 - 2.0 * p)
 
 
+# The pymunk this file runs on. The pose sync uses pymunk.batch, which pymunk 7.0 added and marks
+# experimental (it may change in any minor release); get_body_layout came in 7.4. setup.cfg
+# installs a version from this range, the one the tests ran on.
+PYMUNK_VERSIONS = ">=7.4,<7.5"
+PYMUNK_CALLS = ("batch.get_body_layout", "batch.get_space_bodies", "batch.set_space_bodies",
+                "batch.Buffer", "batch.BodyFields", "Space.on_collision")
+
+
+def pymunk_problem():
+    """None where the installed pymunk has every call this file makes; otherwise one line that
+    names the version, what it lacks and the versions that work."""
+    missing = []
+    for name in PYMUNK_CALLS:
+        owner = pymunk
+        for part in name.split("."):
+            owner = getattr(owner, part, None)
+        if owner is None:
+            missing.append("pymunk." + name)
+    if not missing:
+        return None
+    return (f"pymunk {getattr(pymunk, 'version', '?')} lacks {', '.join(missing)}: the highway "
+            f"runs on pymunk{PYMUNK_VERSIONS} (pip install 'pymunk{PYMUNK_VERSIONS}')")
+
+
 # ----------------------------------------------------------------------------------------------
 # The environment: B episodes stepped together (`HighwayBatch`), and one (`Highway`)
 # ----------------------------------------------------------------------------------------------
@@ -265,6 +292,9 @@ class HighwayBatch:
             raise ValueError(f"unknown config keys {unknown}; allowed: {sorted(DEFAULTS)}")
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
+        problem = pymunk_problem()
+        if problem:
+            raise RuntimeError(problem)
         self.size = int(size)
         self.render_mode = render_mode
         self.config = dict(DEFAULTS, **config)
@@ -876,20 +906,15 @@ class HighwayBatch:
                 len(native), layout.float_stride)
             buffer = pymunk.batch.Buffer()
             buffer.set_float_buf(self._pose[b])   # pymunk reads episode b's rows from here
-            # What pymunk.batch.set_space_bodies hands chipmunk, made once (see _sync_many).
-            records = ffi.new("pmBatchedData *")
-            records.fields = pose_fields.value
-            records.floatArray = buffer._float_arr
-            records.intArray = buffer._int_arr
             self.spaces.append(space)
             self.bodies.append(bodies)
             self.shapes.append(shapes)
             self._pose_rows.append(rows)
-            self._pose_buffers.append((buffer, records))
+            self._pose_buffers.append(buffer)
         # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
         # all the episodes are written in three numpy operations.
         self._same_rows = all(rows == slice(0, self.n_vehicles + 1) for rows in self._pose_rows)
-        self._set_poses = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
+        self._pose_fields = pose_fields
         self._col_angle = layout[fields.ANGLE][0]
         self._col_x = layout[fields.POSITION][0]
 
@@ -911,20 +936,14 @@ class HighwayBatch:
             self._pose[:, :n, self._col_x] = self.x
             self._pose[:, :n, self._col_x + 1] = self.y
             self._pose[:, :n, self._col_angle] = self.heading
-        # The C calls pymunk.batch.set_space_bodies and Space.step make, made directly: the
-        # Python wrappers around them cost more than chipmunk's work here (no body is ever
-        # added, removed or given a post-step callback, which is all the wrappers add).
         for b in episodes:
             if not self._same_rows:
                 rows = self._pose_rows[b]
                 self._pose[b, rows, self._col_x] = self.x[b]
                 self._pose[b, rows, self._col_x + 1] = self.y[b]
                 self._pose[b, rows, self._col_angle] = self.heading[b]
-            buffer, records = self._pose_buffers[b]
-            size, buffer._float_arr.num = buffer._float_arr.num, 0   # read from the start
-            lib.cpSpaceEachBody(self.spaces[b]._space, self._set_poses, records)
-            buffer._float_arr.num = size
-            lib.cpSpaceStep(self.spaces[b]._space, self.dt)
+            pymunk.batch.set_space_bodies(self.spaces[b], self._pose_fields, self._pose_buffers[b])
+            self.spaces[b].step(self.dt)
 
     def _sync_needed(self, last_substep):
         """(B,) bool: the episodes whose pymunk space must get this substep's poses.
@@ -1164,7 +1183,12 @@ def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
     the file system: Ctrl-C exits with 130 and SIGTERM with 143, each with one line, and an
     OSError (a path that is missing, read-only, a file where a folder should be, ...) exits
-    with 1 and one line naming the path and what is wrong with it."""
+    with 1 and one line naming the path and what is wrong with it. A pymunk this file cannot
+    run on exits with 1 and one line before anything starts (see `pymunk_problem`)."""
+    problem = pymunk_problem()
+    if problem:
+        print(f"{prog}: error: {problem}", file=sys.stderr)
+        return 1
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return main(argv)

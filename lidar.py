@@ -19,8 +19,10 @@ Three pymunk facts matter for a correct scan:
 * Speed: ``Space.segment_query_first`` wraps the C call ``cpSpaceSegmentQueryFirst`` and
   builds a Python result object each time, which costs four times the query itself. ``scan``
   makes the same C call directly with one reused result struct (about 0.7 µs a ray instead of
-  3); ``scan_reference`` does the same scan through the public method, and the tests check the
-  two agree.
+  3), through pymunk's private cffi module: the one place this project reaches past pymunk's
+  public API (see `chipmunk_segment_query` at the end). Where that module lacks the call, the
+  scan takes the public route and reads the same distances; the tests check both routes, and
+  ``scan_reference`` (the public method, written plainly), agree.
 * pymunk caches each shape's bounding box and refreshes it only in ``Space.step`` or
   ``Space.reindex_shapes_for_body``. A body teleported by setting ``body.position`` is, until
   then, invisible to segment queries at its new place (and still "seen" at its old one). Pass
@@ -31,7 +33,6 @@ import math
 
 import numpy as np
 import pymunk
-from pymunk._chipmunk_cffi import ffi, lib
 
 
 class Lidar:
@@ -58,7 +59,8 @@ class Lidar:
         # Ray directions relative to the heading, computed once: angle_k = 2πk / n_rays.
         self.angles = 2.0 * np.pi * np.arange(self.n_rays) / self.n_rays
         self._fan = self.max_range * np.stack([np.cos(self.angles), np.sin(self.angles)], axis=1)
-        self._hit = ffi.new("cpSegmentQueryInfo *")  # reused by every query of `scan`
+        # chipmunk's query and one result struct reused by every ray, or None: the public route.
+        self._chipmunk = chipmunk_segment_query()
 
     def ray_ends(self, position, heading):
         """End points (n_rays, 2) of the rays from ``position`` for a car facing ``heading``."""
@@ -93,14 +95,19 @@ class Lidar:
         rotations = [[[math.cos(h), math.sin(h)], [-math.sin(h), math.cos(h)]] for h in headings]
         # The heading-0 fan rotated into every heading (as `ray_ends` does it, one at a time).
         ends = np.matmul(self._fan, np.array(rotations)) + np.array(starts)[:, None, :]
-        query, hit, radius = lib.cpSpaceSegmentQueryFirst, self._hit, self.radius
-        out = []
-        # One segment query a ray: chipmunk returns the first shape hit (NULL for none) and
-        # fills `hit.alpha`, the fraction of the segment travelled before hitting it.
-        for space, start, fan in zip(spaces, starts, ends.tolist()):
-            space_ptr = space._space
-            out.append([hit.alpha if query(space_ptr, start, end, radius, ray_filter, hit)
-                        else 1.0 for end in fan])
+        radius, out = self.radius, []
+        # One segment query a ray, reading the fraction `alpha` of the ray travelled before the
+        # first shape it hits, 1.0 where it hits none.
+        if self._chipmunk is None:   # pymunk's public API: a Python result object a ray
+            for space, start, fan in zip(spaces, starts, ends.tolist()):
+                hits = (space.segment_query_first(start, end, radius, ray_filter) for end in fan)
+                out.append([1.0 if hit is None else hit.alpha for hit in hits])
+        else:   # the same C call, made directly: it returns the shape hit (NULL for none)
+            query, hit = self._chipmunk  # and fills `hit.alpha`
+            for space, start, fan in zip(spaces, starts, ends.tolist()):
+                space_ptr = space._space
+                out.append([hit.alpha if query(space_ptr, start, end, radius, ray_filter, hit)
+                            else 1.0 for end in fan])
         return np.array(out, dtype=np.float64).reshape(len(starts), self.n_rays) * self.max_range
 
     def scan_reference(self, space, position, heading, exclude=0, moved=()):
@@ -124,3 +131,21 @@ class Lidar:
     @staticmethod
     def _filter(exclude):
         return pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ exclude)
+
+
+# ------------------------------------------------------------------ pymunk's C library
+def chipmunk_segment_query():
+    """chipmunk's ``cpSpaceSegmentQueryFirst`` and a result struct to reuse, through pymunk's
+    private cffi module, or None where this pymunk does not offer them.
+
+    The only call into pymunk's internals in this project. pymunk 7.4 (the version setup.cfg
+    installs) has it; another pymunk may not, and then `Lidar.scan_many` takes the public
+    ``Space.segment_query_first`` instead: the same C query, the same readings, slower (a
+    batch of highway episodes steps at about half the speed). ``Space._space``, the
+    C pointer `scan_many` passes, comes with the same module.
+    """
+    try:
+        from pymunk._chipmunk_cffi import ffi, lib
+        return lib.cpSpaceSegmentQueryFirst, ffi.new("cpSegmentQueryInfo *")
+    except Exception:   # ImportError, AttributeError, cffi's error for an unknown struct
+        return None

@@ -448,3 +448,59 @@ def test_guard_rails_outlast_the_longest_episode():
     env._sync_space()
     obs = env._observation()
     assert obs[env.lidar.n_rays // 4] < 1.0 and obs[3 * env.lidar.n_rays // 4] < 1.0
+
+
+# ------------------------------------------------------------------ the pymunk it runs on
+def test_the_installed_pymunk_has_every_call_and_the_fast_lidar_route():
+    import lidar
+
+    assert highway.pymunk_problem() is None
+    assert lidar.chipmunk_segment_query() is not None, (
+        "this pymunk has no cpSpaceSegmentQueryFirst in its private cffi module: the LIDAR "
+        "takes the public route (same readings, slower)")
+
+
+def test_setup_cfg_allows_the_pymunk_versions_the_code_states():
+    setup = (ROOT / "setup.cfg").read_text(encoding="utf-8")
+    assert f"pymunk{highway.PYMUNK_VERSIONS}" in setup.replace(" ", "")
+
+
+def test_a_pymunk_without_a_needed_call_is_refused_in_one_line(monkeypatch):
+    monkeypatch.setattr(highway, "PYMUNK_CALLS", highway.PYMUNK_CALLS + ("batch.no_such_call",))
+    with pytest.raises(RuntimeError, match=r"lacks pymunk\.batch\.no_such_call: the highway runs "
+                                           r"on pymunk>=7\.4,<7\.5"):
+        Highway()
+
+
+@pytest.mark.parametrize("script", ["ailrs.py", "expert.py", "highway.py"])
+def test_every_command_line_ends_in_one_line_on_an_old_pymunk(tmp_path, script):
+    # A stand-in for pymunk 6: the module exists, pymunk.batch and Space.on_collision do not.
+    (tmp_path / "pymunk").mkdir()
+    (tmp_path / "pymunk" / "__init__.py").write_text(
+        "version = '6.11.1'\nclass Space:\n    pass\n")
+    out = subprocess.run([sys.executable, script], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60, env={"PATH": "", "PYTHONPATH": str(tmp_path)})
+    assert out.returncode == 1
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    assert out.stderr.startswith(f"{script}: error: pymunk 6.11.1 lacks pymunk.batch.")
+    assert "pip install 'pymunk>=7.4,<7.5'" in out.stderr
+
+
+def test_the_public_lidar_route_drives_the_same_episodes(monkeypatch):
+    import lidar
+
+    def episode(env):
+        rng = np.random.default_rng(4)
+        observations = [env.reset(seed=4)[0]]
+        for _ in range(60):
+            obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+            observations.append(obs)
+            if terminated or truncated:
+                break
+        return np.array(observations)
+
+    fast = episode(Highway(vehicles=30))
+    monkeypatch.setattr(lidar, "chipmunk_segment_query", lambda: None)
+    public = Highway(vehicles=30)
+    assert public.lidar._chipmunk is None
+    np.testing.assert_array_equal(episode(public), fast)   # the same C query: bit for bit

@@ -10,11 +10,17 @@ from highway import CAT_EGO, Highway
 from lidar import Lidar
 
 
-@pytest.fixture(params=["scan", "scan_reference"])
+@pytest.fixture(params=["scan", "scan_public_route", "scan_reference"])
 def scan(request):
-    """Each analytic test runs on both scans: the fast one (the C call) and the one through
-    pymunk's public Space.segment_query_first (the lidar-scan exercise)."""
-    return lambda lidar, *args, **kwargs: getattr(lidar, request.param)(*args, **kwargs)
+    """Each analytic test runs on three scans: the fast one (chipmunk's C call, made directly),
+    the same scan where pymunk lacks that call (its public Space.segment_query_first), and
+    `scan_reference` (the same public method, written plainly: the lidar-scan exercise)."""
+    def run(lidar, *args, **kwargs):
+        if request.param == "scan_public_route":
+            lidar._chipmunk = None
+            return lidar.scan(*args, **kwargs)
+        return getattr(lidar, request.param)(*args, **kwargs)
+    return run
 
 
 def box_space(center, size, angle=0.0, category=0b10):
