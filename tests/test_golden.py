@@ -104,7 +104,7 @@ def actions_and_margins(theta, mu, sigma, observations, margins):
     of the largest score (an exact tie, as at theta = 0, is no margin at risk: skipped)."""
     policy = ailrs.LinearPolicy(theta, mu, sigma)
     states = np.asarray(observations, dtype=np.float64)
-    scores = np.matmul(policy._weights, states[:, :, None])[:, :, 0] - policy._offset
+    scores = np.array([policy.scores(state) for state in states])
     top2 = np.sort(scores, axis=1)[:, -2:]
     gaps = top2[:, 1] - top2[:, 0]
     scale = max(np.abs(scores).max(), 1e-300)
