@@ -389,6 +389,9 @@ class Discriminator:
         return self._loss_and_grad(*_check_disc_data(self, s_exp, a_exp, s_pol, a_pol))
 
     def _loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
+        """`loss_and_grad` on pairs already checked: (L, dL/dw, dL/dc), L a Python float with the
+        penalty l2/2 ||w||^2 in it, dL/dw an array (p, n) with the penalty's l2 w in it, dL/dc an
+        array (p,); both new arrays, and the weights and the bias are left as they are."""
         p = self.weights.shape[0]
         loss, g_exp, g_pol = DISCRIMINATOR_LOSSES[self.loss](self._logits(s_exp, a_exp),
                                                              self._logits(s_pol, a_pol))
@@ -1547,6 +1550,9 @@ def dagger(env, oracle, demos, *, rounds=8, episodes=20, bc_steps=2000, seed_bas
     policies, pairs = [], []
     for r in range(rounds):
         pairs.append(len(actions))
+        # The round sets `policy` (this round's LinearPolicy, fitted on every pair so far) and
+        # adds its visited states, labelled by the oracle, to `states` and `actions` (the order
+        # of the pairs does not matter).
         ### BEGIN SOLUTION dagger
         policy = LinearPolicy(*fit_bc(states, actions, n_actions, steps=bc_steps))
         tasks = [(policy.theta, policy.mu, policy.sigma, seed_base + r * episodes + i, None)

@@ -107,7 +107,8 @@ class Lidar:
         """The same scan as `scan` through pymunk's public ``Space.segment_query_first``
         (slower): one query a ray, from the sensor to ``ray_ends(position, heading)[k]``,
         reading the first hit's distance (its ``alpha``, the fraction of the ray travelled, times
-        ``max_range``), or ``max_range`` where the ray hits nothing."""
+        ``max_range``), or ``max_range`` where the ray hits nothing. Through the public API only
+        (the lidar-scan exercise): neither `scan_many` nor its C calls."""
         for body in moved:
             space.reindex_shapes_for_body(body)
         ray_filter = self._filter(exclude)
