@@ -6,6 +6,7 @@
     python tests/bench.py --sweep search         # AILRS settings: agreement, speed, collisions (slow)
     python tests/bench.py --sweep discriminator  # a second round
     python tests/bench.py --dagger               # what agreement the linear policy class can reach
+    python tests/bench.py --lidar                # microseconds a LIDAR scan: scan, scan_reference
     python tests/bench.py --signals 300          # Ctrl-C at random moments of training with 2
                                                  # workers: how many stops hang (slow)
 
@@ -182,6 +183,29 @@ def dagger(rounds=8, episodes=20):
               f"collisions/100 {100 * held_out['collision'].mean():.0f}", flush=True)
 
 
+def lidar_timings(rays=(16, 360), repeats=5, scans=500, seed=0):
+    """Microseconds a scan of the ego's LIDAR on the default highway (with `rays` rays): the
+    fast `scan` (direct C calls) and `scan_reference` (pymunk's public segment_query_first, the
+    lidar-scan exercise), each the best of `repeats` runs of `scans` scans from the same pose."""
+    from highway import CAT_EGO
+
+    print(f"microseconds a LIDAR scan on the default highway, best of {repeats} x {scans} scans")
+    for n_rays in rays:
+        env = Highway(n_rays=n_rays)
+        env.reset(seed=seed)
+        pose = (env.space, (env.x[0], env.y[0]), 0.0)
+        cells = []
+        for name in ("scan", "scan_reference"):
+            scan, best = getattr(env.lidar, name), float("inf")
+            for _ in range(repeats):
+                start = time.perf_counter()
+                for _ in range(scans):
+                    scan(*pose, exclude=CAT_EGO)
+                best = min(best, (time.perf_counter() - start) / scans)
+            cells.append(f"{name} {1e6 * best:7.1f}")
+        print(f"{n_rays:4d} rays: " + "   ".join(cells), flush=True)
+
+
 def _signals_child(mode):
     """--signals' child: train the experiment's highway with 2 workers again and again, each
     time until a Ctrl-C; print "go" as a run starts and "stopped" as its KeyboardInterrupt
@@ -270,6 +294,8 @@ def main(argv=None):
     parser.add_argument("--sweep", choices=sorted(SWEEPS), help="compare AILRS settings (slow)")
     parser.add_argument("--dagger", action="store_true",
                         help="DAgger: what on-policy agreement the linear class can reach")
+    parser.add_argument("--lidar", action="store_true",
+                        help="microseconds a LIDAR scan, 16 and 360 rays: scan, scan_reference")
     parser.add_argument("--iters", type=int, default=200, help="iterations a --sweep run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                         help="the training seeds of every --sweep setting")
@@ -291,6 +317,9 @@ def main(argv=None):
         return 0
     if args.dagger:
         dagger()
+        return 0
+    if args.lidar:
+        lidar_timings()
         return 0
     if args.sweep:
         if args.iters < 1 or min(args.seeds) < 0 or args.processes < 1:
