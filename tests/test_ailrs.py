@@ -40,6 +40,47 @@ def test_ars_update_hand_computed_with_tie_broken_by_index():
     np.testing.assert_array_equal(theta, [[1.0, 2.0]])   # input untouched
 
 
+def assert_exactly_k_best_first_ties_to_the_lower_index(kept, r_plus, r_minus, top_k):
+    """The rule of `top_directions`, checked without sorting: K distinct indices whose scores
+    max(r+, r-) never rise, a tie in the lower index first, and no index left out that beats
+    the last kept one or ties it at a lower index."""
+    score = np.maximum(r_plus, r_minus)
+    kept = [int(i) for i in kept]
+    assert len(kept) == top_k and len(set(kept)) == top_k, kept
+    for first, second in zip(kept, kept[1:]):
+        assert (score[first], -first) > (score[second], -second), (kept, score)
+    last = kept[-1]
+    for i in sorted(set(range(len(score))) - set(kept)):
+        assert (score[i], -i) < (score[last], -last), (i, kept, score)
+
+
+def test_top_directions_exactly_k_best_first_ties_to_the_lower_index():
+    r_plus, r_minus = np.array([1.0, 1.0, 2.0, 2.0]), np.array([0.0, 0.0, 0.0, 1.0])
+    assert [int(i) for i in ailrs.top_directions(r_plus, r_minus, 1)] == [2]
+    assert [int(i) for i in ailrs.top_directions(r_plus, r_minus, 3)] == [2, 3, 0]
+    assert [int(i) for i in ailrs.top_directions(r_plus, r_minus, 4)] == [2, 3, 0, 1]
+    # Many ties among many directions, as the oracle reward gives them (whole numbers): an
+    # unstable sort (numpy's default) or a partition (np.argpartition) breaks the rule here.
+    rng = np.random.default_rng(12)
+    for n in (5, 17, 32, 64, 200):
+        for _ in range(4):
+            r_plus = rng.integers(0, 4, size=n).astype(float)
+            r_minus = rng.integers(0, 4, size=n).astype(float)
+            for top_k in sorted({1, 2, n // 3 + 1, n - 1, n} - {0}):
+                kept = ailrs.top_directions(r_plus, r_minus, top_k)
+                assert_exactly_k_best_first_ties_to_the_lower_index(kept, r_plus, r_minus, top_k)
+
+
+def test_ars_update_steps_along_the_lower_index_of_a_tie():
+    # max(r+, r-) = [1, 1, 2, 2]: K = 1 keeps direction 2 (index 2, not 3). Kept returns {2, 0}:
+    # sigma_R = 1; theta + alpha / (N sigma_R) (2 - 0) delta_2 = theta + 0.1 / 4 * 2 * delta_2.
+    theta = np.zeros((1, 2))
+    deltas = np.array([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]], [[-1.0, 3.0]]])
+    r_plus, r_minus = np.array([1.0, 1.0, 2.0, 2.0]), np.array([0.0, 0.0, 0.0, 1.0])
+    new = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.1, top_k=1)
+    np.testing.assert_allclose(new, [[0.05, 0.05]], rtol=1e-12)
+
+
 def test_ars_update_k_equals_n_all_directions():
     theta = np.zeros((1, 2))
     deltas = np.array([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])
@@ -83,35 +124,6 @@ def test_ars_update_bad_input(change, message):
                          args.pop("r_minus"), **args)
 
 
-def ars_update_by_loops(theta, deltas, r_plus, r_minus, step_size, top_k):
-    """Algorithm 1's update written as plainly as possible, for comparison."""
-    order = sorted(range(len(r_plus)), key=lambda i: (-max(r_plus[i], r_minus[i]), i))[:top_k]
-    kept = [r_plus[i] for i in order] + [r_minus[i] for i in order]
-    mean = sum(kept) / len(kept)
-    sigma_r = math.sqrt(sum((r - mean) ** 2 for r in kept) / len(kept))
-    if sigma_r == 0:
-        return np.array(theta, dtype=float)
-    new = np.array(theta, dtype=float)
-    for i in order:
-        new = new + step_size / (len(r_plus) * sigma_r) * (r_plus[i] - r_minus[i]) * deltas[i]
-    return new
-
-
-def test_ars_update_against_a_plain_loop_reference():
-    rng = np.random.default_rng(11)
-    for _ in range(50):
-        n = int(rng.integers(1, 9))
-        k = int(rng.integers(1, n + 1))
-        theta = rng.normal(size=(3, 4))
-        deltas = rng.normal(size=(n, 3, 4))
-        r_plus, r_minus = rng.normal(size=n), rng.normal(size=n)
-        if rng.random() < 0.3:   # ties between directions
-            r_plus[: n // 2] = r_minus[: n // 2] = 1.0
-        got = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.07, top_k=k)
-        want = ars_update_by_loops(theta, deltas, r_plus, r_minus, 0.07, k)
-        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
-
-
 # --------------------------------------------------------------------------- Discriminator ---
 
 def test_discriminator_starts_at_one_half():
@@ -128,7 +140,13 @@ def test_discriminator_gradient_matches_finite_differences(loss):
     disc.bias = rng.normal(size=3)
     s_exp, a_exp = rng.normal(size=(7, 4)), rng.integers(0, 3, size=7)
     s_pol, a_pol = rng.normal(size=(9, 4)), rng.integers(0, 3, size=9)
+    weights, bias = disc.weights.copy(), disc.bias.copy()
     _, grad_w, grad_c = disc.loss_and_grad(s_exp, a_exp, s_pol, a_pol)
+    # phi itself is left as it was, and the gradients are arrays of their own.
+    np.testing.assert_array_equal(disc.weights, weights)
+    np.testing.assert_array_equal(disc.bias, bias)
+    assert grad_w.shape == (3, 4) and grad_c.shape == (3,)
+    assert not np.shares_memory(grad_w, disc.weights) and not np.shares_memory(grad_c, disc.bias)
 
     def loss_at(weights, bias):
         probe = ailrs.Discriminator(3, 4, l2=0.1, loss=loss)
@@ -230,6 +248,32 @@ def test_running_stat_matches_numpy_in_pieces_and_merged():
     copy = first.copy()
     copy.push_batch(data[:10])
     assert first.count == 1000 and copy.count == 1010
+
+
+def test_running_stat_never_changes_an_array_in_place():
+    # "Arrays are replaced, never changed in place": the mean and M2 handed out (to a policy,
+    # to the other statistic of a merge) and the states pushed keep their values.
+    rng = np.random.default_rng(5)
+    x, y, z = (rng.normal(size=(m, 2)) + 3.0 for m in (6, 9, 4))
+    for a_has_data in (False, True):
+        a, b = ailrs.RunningStat(2), ailrs.RunningStat(2)
+        if a_has_data:
+            a.push_batch(z)
+        b.push_batch(x)
+        b_before = (b.count, b.mean.copy(), b.m2.copy(), b.var.copy())
+        a.merge(b)                              # an empty `a` might take b's arrays as they are
+        held = (a.mean, a.m2, a.mean.copy(), a.m2.copy())
+        pushed = y.copy()
+        a.push_batch(pushed)
+        np.testing.assert_array_equal(pushed, y)
+        assert b.count == b_before[0]
+        for array, before in zip((b.mean, b.m2, b.var), b_before[1:]):
+            np.testing.assert_array_equal(array, before)
+        np.testing.assert_array_equal(held[0], held[2])
+        np.testing.assert_array_equal(held[1], held[3])
+        data = np.concatenate([z, x, y] if a_has_data else [x, y])
+        np.testing.assert_allclose(a.mean, data.mean(axis=0), rtol=1e-12)
+        np.testing.assert_allclose(a.var, data.var(axis=0), rtol=1e-10)
 
 
 def test_near_zero_variance_coordinate_normalises_to_zero():

@@ -83,6 +83,49 @@ def test_the_carrying_car_is_never_seen(scan):
     assert np.count_nonzero(seen < 50.0) < 36
 
 
+def test_a_thick_ray_hits_what_a_thin_one_misses(scan):
+    # A ray of radius r is a disc swept along it: it stops r short of a face, and it touches a
+    # corner that a thin ray passes 0.3 m beside, at 8 - sqrt(r^2 - 0.3^2).
+    face, _ = box_space((10.0, 0.0), (4.0, 10.0))        # near face x = 8
+    beside, _ = box_space((10.0, 5.3), (4.0, 10.0))      # lower edge y = 0.3, from x = 8
+    thin, thick = Lidar(n_rays=4, max_range=50.0), Lidar(n_rays=4, max_range=50.0, radius=0.5)
+    assert scan(thick, face, (0.0, 0.0), 0.0)[0] == pytest.approx(7.5, abs=1e-9)
+    assert scan(thin, beside, (0.0, 0.0), 0.0)[0] == 50.0
+    assert scan(thick, beside, (0.0, 0.0), 0.0)[0] == pytest.approx(8.0 - 0.4, abs=1e-9)
+
+
+def test_scan_reference_makes_one_public_query_a_ray():
+    # The lidar-scan exercise is about pymunk's public API: one query a ray through the Space's
+    # own methods (segment_query_first, or segment_query and the nearest hit), from the sensor
+    # to ray_ends()[k], with the lidar's radius and the filter that leaves the excluded
+    # category out. (`scan` makes the same queries as C calls, which this does not count.)
+    space, _ = box_space((10.0, 0.0), (4.0, 10.0))
+    calls = []
+
+    def counted(method):
+        def query(start, end, radius, shape_filter):
+            calls.append((tuple(start), tuple(end), radius, shape_filter))
+            return method(start, end, radius, shape_filter)
+        return query
+
+    space.segment_query_first = counted(space.segment_query_first)
+    space.segment_query = counted(space.segment_query)
+    lidar = Lidar(n_rays=6, max_range=30.0, radius=0.25)
+    position, heading, exclude = (1.5, -2.0), 0.3, 0b100
+    got = lidar.scan_reference(space, position, heading, exclude=exclude)
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and got.shape == (6,)
+    assert len(calls) == 6, f"{len(calls)} public queries for 6 rays"
+    np.testing.assert_allclose([c[0] for c in calls], [position] * 6, atol=1e-12)
+    np.testing.assert_allclose([c[1] for c in calls], lidar.ray_ends(position, heading),
+                               atol=1e-9)
+    assert all(c[2] == 0.25 for c in calls)
+    for _, _, _, shape_filter in calls:
+        assert shape_filter.mask & exclude == 0
+        assert shape_filter.mask | exclude == pymunk.ShapeFilter.ALL_MASKS()
+    np.testing.assert_allclose(got, lidar.scan(space, position, heading, exclude=exclude),
+                               rtol=0, atol=1e-9)
+
+
 def test_teleported_body_needs_reindex(scan):
     space, body = box_space((10.0, 0.0), (2.0, 2.0))
     lidar = Lidar(n_rays=4, max_range=50.0)
