@@ -3,19 +3,29 @@
     python tests/exercises.py list                      # one line an exercise: id, kind, title
     python tests/exercises.py student DIR [ID ...]      # a copy of the project in DIR with the
                                                         # solutions of these (all) cut out
-    python tests/exercises.py check ID [--repo DIR]     # run the exercise's checks on DIR (by
-                                                        # default this project); exit 0 if they
-                                                        # pass, else 1 with a one-line hint
+    python tests/exercises.py check ID [ID ...] [--repo DIR]   # run these exercises' checks on
+                                                        # DIR (by default this project), a line
+                                                        # each; exit 0 if they pass, 1 (with a
+                                                        # hint) if not, 2 if DIR is not a copy
+    python tests/exercises.py sheet | key               # print the handout's two parts
 
 In the reference code each implement-exercise's solution lies between the comment lines
 ``### BEGIN SOLUTION <id>`` and ``### END SOLUTION <id>`` (nbgrader's convention, with an id);
 a student's copy has each such region replaced by
 ``raise NotImplementedError("exercise <id>: see EXERCISES.md")`` at the region's indentation,
-signatures and docstrings kept. The checks are this project's own tests (copied, so a student
-cannot weaken them), run against the copy's modules. Standard library only.
+signatures and docstrings kept.
+
+Hidden tests, as nbgrader has them: the files of HIDDEN (the checks whose bodies hold a complete
+answer, a plain re-implementation used as the reference, and the proof of the checks with its
+correct and wrong answers) stay with the instructor; a student's copy has the tests a student
+may read, and its EXERCISES.md is the student sheet (the handout without its key). `check` runs
+the exercise's tests from this tree (copied to a scratch folder, so a student cannot weaken
+them), hidden ones included where this tree has them, against the copy's modules, and makes
+sure that every module the tests imported is the copy's. Standard library only.
 """
 
 import argparse
+import importlib
 import os
 import re
 import shutil
@@ -29,6 +39,16 @@ ROOT = Path(__file__).resolve().parent.parent
 SKIP = {".git", ".venv", ".venv-ci", "runs", "__pycache__", ".pytest_cache", "build"}
 BEGIN = re.compile(r"^(?P<indent>\s*)### BEGIN SOLUTION (?P<id>[\w-]+)\s*$")
 END = re.compile(r"^\s*### END SOLUTION (?P<id>[\w-]+)\s*$")
+MODULES = ("ailrs", "highway", "lidar", "expert")   # the project's modules: a copy has them all
+# Instructor only, never in a student's copy: tests whose bodies hold a complete answer, and the
+# proof of the checks (with a correct and wrong answers to every implement-exercise).
+HIDDEN = ("tests/test_grading.py", "tests/test_exercises.py")
+GRADING = "tests/test_grading.py"
+# The handout's key (answers, reference figures, the instructor's notes) lies between these
+# lines of EXERCISES.md; the student sheet is the rest.
+KEY_BEGIN, KEY_END = "<!-- BEGIN KEY -->", "<!-- END KEY -->"
+REPO_VARIABLE = "AILRS_EXERCISE_REPO"   # set by run_checks: the copy the guard holds imports to
+FOREIGN = 7                             # pytest's exit status when the guard found another copy
 
 
 @dataclass
@@ -38,6 +58,16 @@ class Exercise:
     title: str
     checks: list = field(default_factory=list)   # pytest node ids, relative to the project
     hint: str = ""
+    hidden: list = field(default_factory=list)   # node ids in GRADING, run where it exists
+    needs: tuple = ()          # implement-exercises whose code the checks and the runs call
+
+
+# Every `python ailrs.py` run trains AILRS: it needs these three written first.
+TRAINING = ("running-stat", "ls-discriminator", "ars-update")
+
+
+def _grading(*names):
+    return [f"{GRADING}::{name}" for name in names]
 
 
 def _ailrs(*names):
@@ -47,55 +77,68 @@ def _ailrs(*names):
 EXERCISES = [   # in the order of EXERCISES.md: from reading the code to research
     Exercise("running-stat", "implement", "mu and Sigma of every state seen, by Welford and Chan",
              _ailrs("test_running_stat_matches_numpy_in_pieces_and_merged",
+                    "test_running_stat_never_changes_an_array_in_place",
                     "test_near_zero_variance_coordinate_normalises_to_zero",
                     "test_running_stat_empty_and_bad_input"),
-             "combine counts, means and M2 with Chan et al.'s formula; compare with np.var"),
+             "combine counts, means and M2 with Chan et al.'s formula, replacing the arrays "
+             "(never changing them in place); compare with np.var"),
     Exercise("lidar-scan", "implement", "a LIDAR scan from Space.segment_query_first, a query a ray",
              ["tests/test_lidar.py::test_ray_straight_at_a_box_face[scan_reference]",
               "tests/test_lidar.py::test_oblique_ray_hits_face_at_distance_over_cos",
               "tests/test_lidar.py::test_ray_k_points_at_heading_plus_2pi_k_over_n[scan_reference]",
               "tests/test_lidar.py::test_miss_reads_max_range[scan_reference]",
               "tests/test_lidar.py::test_the_carrying_car_is_never_seen[scan_reference]",
+              "tests/test_lidar.py::test_a_thick_ray_hits_what_a_thin_one_misses[scan_reference]",
+              "tests/test_lidar.py::test_scan_reference_makes_one_public_query_a_ray",
               "tests/test_lidar.py::test_random_boxes_against_the_slab_method[scan_reference]",
               "tests/test_lidar.py::test_fast_scan_equals_public_pymunk_api"],
-             "one segment_query_first from the sensor to each of ray_ends(); a hit reads "
-             "alpha * max_range, a miss max_range"),
+             "one space.segment_query_first(start, end, self.radius, ray_filter) from the "
+             "sensor to each of ray_ends(); a hit reads alpha * max_range, a miss max_range"),
     Exercise("ars-update", "implement", "the ARS step of theta: top-K, sigma_R, alpha / (N sigma_R)",
              _ailrs("test_ars_update_hand_computed_with_tie_broken_by_index",
+                    "test_top_directions_exactly_k_best_first_ties_to_the_lower_index",
+                    "test_ars_update_steps_along_the_lower_index_of_a_tie",
                     "test_ars_update_k_equals_n_all_directions",
                     "test_ars_update_zero_sigma_returns_unchanged_copy",
-                    "test_ars_update_against_a_plain_loop_reference", "test_ars_update_bad_input"),
-             "keep exactly K by max(r+, r-), ties to the lower index; sigma_R over the 2K kept "
-             "returns; divide by N sigma_R, as Algorithm 1 does"),
+                    "test_ars_update_bad_input"),
+             "keep exactly K by max(r+, r-), best first, ties to the lower index (a stable "
+             "sort); sigma_R over the 2K kept returns; divide by N sigma_R, as Algorithm 1 does",
+             _grading("test_ars_update_against_a_plain_loop_reference",
+                      "test_top_directions_against_a_plain_sort")),
     Exercise("ls-discriminator", "implement", "the least-squares loss and its gradient, by hand",
              _ailrs("test_discriminator_gradient_matches_finite_differences",
                     "test_loss_derivative_in_the_logits_matches_finite_differences",
                     "test_discriminator_loss_is_least_squares",
                     "test_discriminator_separates_state_action_pairs"),
              "dL/dz = dL/dD * D(1 - D), with the 1/m of each mean; then scatter it to each "
-             "pair's own action's row"),
+             "pair's own action's row (new arrays: the weights stay as they are)"),
     Exercise("rollout-reward", "experiment", "a rollout's reward as the paper's mean, not a sum",
              _ailrs("test_rollout_reward_mean_is_the_papers_expectation",
-                    "test_reward_is_the_sum_over_steps")),
+                    "test_reward_is_the_sum_over_steps"), needs=TRAINING),
     Exercise("gail-loss", "experiment", "GAIL's cross-entropy loss instead of least squares",
              _ailrs("test_discriminator_gradient_matches_finite_differences",
-                    "test_cross_entropy_loss_by_hand")),
+                    "test_cross_entropy_loss_by_hand"), needs=TRAINING),
     Exercise("lidar-rays", "experiment", "how many LIDAR rays: 16, 32, 360",
              ["tests/test_lidar.py::test_360_rays_work",
-              "tests/test_expert.py::test_keeps_right_only_when_it_can_see_far_enough"]),
+              "tests/test_expert.py::test_keeps_right_only_when_it_can_see_far_enough"],
+             needs=TRAINING),
     Exercise("bc-flips", "experiment", "does BC flip decisions? action switches per episode",
-             ["tests/test_cli.py::test_lane_changes_are_normalised_by_the_experts"]),
+             ["tests/test_cli.py::test_lane_changes_are_normalised_by_the_experts"],
+             needs=TRAINING),
     Exercise("dagger", "implement", "DAgger with the expert as the oracle",
-             ["tests/test_bc.py::test_dagger_against_a_plain_reference",
+             ["tests/test_bc.py::test_dagger_round_zero_is_bc_and_each_round_adds_its_states",
               "tests/test_bc.py::test_dagger_agrees_with_the_expert_on_its_own_states"],
-             "each round: fit BC on everything so far, run it on the round's seeds, label what "
-             "it visited with the oracle, add it"),
+             "each round: fit BC on everything so far into `policy`, run it on the round's "
+             "seeds, label what it visited with the oracle, add it to states and actions",
+             _grading("test_dagger_against_a_plain_reference")),
     Exercise("oracle-reward", "experiment", "a weak reward or a starved search? the oracle reward",
-             _ailrs("test_oracle_reward_counts_the_experts_actions")),
+             _ailrs("test_oracle_reward_counts_the_experts_actions"), needs=TRAINING),
     Exercise("search-budget", "experiment", "N, K and the step: what the search needs to climb",
-             _ailrs("test_train_imitates_the_expert", "test_workers_give_the_same_result")),
+             _ailrs("test_train_imitates_the_expert", "test_workers_give_the_same_result"),
+             needs=TRAINING),
     Exercise("gymnasium", "experiment", "AILRS on a gymnasium classic-control environment",
-             _ailrs("test_train_imitates_the_expert", "test_demos_as_an_object")),
+             _ailrs("test_train_imitates_the_expert", "test_demos_as_an_object"),
+             needs=TRAINING),
 ]
 BY_ID = {exercise.id: exercise for exercise in EXERCISES}
 
@@ -138,6 +181,44 @@ def blank(text, ids, replacement=None):
     return "".join(lines)
 
 
+# ------------------------------------------------------------------ the handout's two parts
+def handout(text):
+    """(sheet, key) of the handout's source text: the sheet is every line outside the
+    KEY_BEGIN / KEY_END blocks, the key every block, each under the heading it sits below (the
+    exercise's), once. ValueError for a block that is not closed or is nested."""
+    sheet, key, heading, heading_in_key, inside = [], [], None, None, False
+    for number, line in enumerate(text.splitlines(), 1):
+        marker = line.strip()
+        if marker == KEY_BEGIN:
+            if inside:
+                raise ValueError(f"line {number}: {KEY_BEGIN} inside a key block")
+            inside = True
+            if heading is not None and heading_in_key != heading:
+                key += ["", heading, ""] if key else [heading, ""]
+                heading_in_key = heading
+        elif marker == KEY_END:
+            if not inside:
+                raise ValueError(f"line {number}: {KEY_END} without its {KEY_BEGIN}")
+            inside = False
+        elif inside:
+            key.append(line)
+        else:
+            if line.startswith("#"):
+                heading = line
+            sheet.append(line)
+    if inside:
+        raise ValueError(f"a {KEY_BEGIN} block is never closed")
+
+    def tidy(lines):   # no run of blank lines where a block was cut
+        out = []
+        for line in lines:
+            if not (line.strip() == "" and (not out or out[-1].strip() == "")):
+                out.append(line)
+        return "\n".join(out).strip() + "\n"
+    return tidy(sheet), tidy(key)
+
+
+# ------------------------------------------------------------------ a student's copy
 def project_files(root=ROOT):
     """Every file of the project (relative paths), without caches, virtual envs and runs."""
     files = []
@@ -152,16 +233,21 @@ def project_files(root=ROOT):
 
 
 def write_student_copy(folder, ids, replacement=None, root=ROOT):
-    """Copy the project into `folder` with the regions of `ids` blanked (see `blank`)."""
+    """Copy the project into `folder` with the regions of `ids` blanked (see `blank`), without
+    the HIDDEN files, and with the student sheet as its EXERCISES.md."""
     folder = Path(folder)
     unknown = sorted(set(ids) - {e.id for e in EXERCISES if e.kind == "implement"})
     if unknown:
         raise ValueError(f"no implement-exercise {unknown}; see: python tests/exercises.py list")
     for relative in project_files(root):
+        if relative.as_posix() in HIDDEN:
+            continue
         target = folder / relative
         target.parent.mkdir(parents=True, exist_ok=True)
         source = Path(root, relative)
-        if source.suffix == ".py":
+        if relative.as_posix() == "EXERCISES.md":
+            target.write_text(handout(source.read_text(encoding="utf-8"))[0], encoding="utf-8")
+        elif source.suffix == ".py":
             target.write_text(blank(source.read_text(encoding="utf-8"), set(ids), replacement),
                               encoding="utf-8")
         else:
@@ -169,25 +255,126 @@ def write_student_copy(folder, ids, replacement=None, root=ROOT):
     return folder
 
 
+def still_cut(repo):
+    """The ids of the exercises whose regions are still cut out in the copy at `repo`."""
+    cut = set()
+    for name in MODULES:
+        path = Path(repo, name + ".py")
+        if path.is_file():
+            cut |= set(re.findall(r'NotImplementedError\("exercise ([\w-]+): see EXERCISES.md"\)',
+                                  path.read_text(encoding="utf-8")))
+    return cut
+
+
+# ------------------------------------------------------------------ the guard: a pytest plugin
+# run_checks loads this module into the checks' pytest (-p exercises). Before the first test
+# and after the last, every project module must come from the folder named in REPO_VARIABLE
+# (the copy's modules): a copy without a module, or one that loads another, would otherwise be
+# graded on the reference (the installed or the editable one) and pass.
+def foreign_modules(repo):
+    """[(name, file)] of the project's modules that import from outside the folder `repo`."""
+    found = []
+    for name in MODULES:
+        module = sys.modules.get(name)
+        if module is None:
+            try:
+                module = importlib.import_module(name)
+            except Exception:   # a copy whose module does not import: its checks fail on it
+                continue
+        file = getattr(module, "__file__", None)
+        if file is None or Path(file).resolve().parent != Path(repo).resolve():
+            found.append((name, file))
+    return found
+
+
+def _guard_message(found, repo):
+    name, file = found[0]
+    return f"the checks imported {name} from {file}, not from the copy"
+
+
+def pytest_sessionstart(session):
+    repo = os.environ.get(REPO_VARIABLE)
+    found = foreign_modules(repo) if repo else []
+    if found:
+        import pytest
+        pytest.exit("exercises guard: " + _guard_message(found, repo), returncode=FOREIGN)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    repo = os.environ.get(REPO_VARIABLE)
+    found = foreign_modules(repo) if repo else []
+    if found:
+        print("\nexercises guard: " + _guard_message(found, repo))
+        session.exitstatus = FOREIGN
+
+
 # ------------------------------------------------------------------ checks
-def run_checks(exercise, repo, verbose=False):
-    """(passed, summary line): the exercise's checks, this project's tests, on repo's modules."""
+def not_a_copy(repo):
+    """Why the folder `repo` is not a copy of the project (a str), or None if it is one."""
+    repo = Path(repo)
+    if not repo.is_dir():
+        return f"{repo} is not a folder"
+    missing = [name + ".py" for name in MODULES if not (repo / (name + ".py")).is_file()]
+    if missing:
+        return (f"{repo} is not a copy of the project: it has no {', '.join(missing)} (a "
+                f"student's copy has {', '.join(m + '.py' for m in MODULES)} at its top)")
+    return None
+
+
+def check_nodes(exercise, root=ROOT):
+    """The exercise's pytest node ids: its checks, and its hidden ones where `root` has them."""
+    return exercise.checks + (exercise.hidden if (Path(root) / GRADING).is_file() else [])
+
+
+def _belongs(result_node, node):
+    return result_node == node or result_node.startswith(node + "[")
+
+
+def run_checks(chosen, repo, verbose=False):
+    """The checks of the exercises `chosen`, this tree's tests, on repo's modules, in one pytest
+    run: (None, {id: (passed, summary)}), or (the guard's message, {}) when a module the checks
+    imported came from outside the copy."""
+    nodes = list(dict.fromkeys(node for e in chosen for node in check_nodes(e)))
     with tempfile.TemporaryDirectory(prefix="ailrs-check-") as scratch:
         scratch = Path(scratch)
         shutil.copytree(ROOT / "tests", scratch / "tests",
                         ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        # The copy's four modules and nothing else of it (no sitecustomize.py, conftest.py or
+        # numpy.py of the copy's can join the run).
+        graded = scratch / "graded"
+        graded.mkdir()
+        for name in MODULES:
+            if Path(repo, name + ".py").is_file():
+                shutil.copy2(Path(repo, name + ".py"), graded / (name + ".py"))
         (scratch / "pytest.ini").write_text("[pytest]\n")
         environment = dict(os.environ, PYTHONPATH=os.pathsep.join(
-            [str(Path(repo).resolve()), str(scratch / "tests")]))
-        command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                   "-c", str(scratch / "pytest.ini"), "--rootdir", str(scratch),
-                   *exercise.checks]
+            [str(graded), str(scratch / "tests")]), **{REPO_VARIABLE: str(graded)})
+        command = [sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider",
+                   "-p", "exercises", "-c", str(scratch / "pytest.ini"),
+                   "--rootdir", str(scratch), *nodes]
         result = subprocess.run(command, cwd=scratch, env=environment, capture_output=True,
-                                text=True)
+                                text=True, timeout=600)
     if verbose:
         print(result.stdout + result.stderr)
-    last = (result.stdout.strip().splitlines() or ["(no output)"])[-1]
-    return result.returncode == 0, last.strip("= ")
+    if result.returncode == FOREIGN:
+        guard = [line for line in (result.stdout + result.stderr).splitlines()
+                 if "exercises guard: " in line]
+        return (guard[-1].split("exercises guard: ", 1)[1].strip(" !") if guard
+                else "a module came from outside the copy"), {}
+    outcomes = re.findall(r"^(PASSED|FAILED|ERROR) (\S+)", result.stdout, flags=re.M)
+    last = (result.stdout.strip().splitlines() or ["(no output)"])[-1].strip("= ")
+    report = {}
+    for exercise in chosen:
+        mine = [outcome for outcome, node in outcomes
+                if any(_belongs(node, n) for n in check_nodes(exercise))]
+        passed, failed = mine.count("PASSED"), len(mine) - mine.count("PASSED")
+        if not mine:   # nothing ran: an error while collecting (a copy that does not import)
+            report[exercise.id] = (False, last)
+        else:
+            report[exercise.id] = (failed == 0 and result.returncode in (0, 1),
+                                   f"{failed} failed, {passed} passed" if failed
+                                   else f"{passed} passed")
+    return None, report
 
 
 def main(argv=None):
@@ -197,14 +384,23 @@ def main(argv=None):
     student = commands.add_parser("student", help="write a student's copy")
     student.add_argument("folder")
     student.add_argument("ids", nargs="*", help="the implement-exercises to cut out (all)")
-    check = commands.add_parser("check", help="run an exercise's checks")
-    check.add_argument("id")
+    check = commands.add_parser("check", help="run exercises' checks (one pytest run)")
+    check.add_argument("ids", nargs="+", metavar="ID")
     check.add_argument("--repo", default=str(ROOT), help="the copy to check (this project)")
     check.add_argument("--verbose", action="store_true", help="show pytest's output")
+    commands.add_parser("sheet", help="print the student sheet (the handout without its key)")
+    commands.add_parser("key", help="print the instructor's key (answers, figures, commands)")
     args = parser.parse_args(argv)
     if args.command == "list":
         for e in EXERCISES:
             print(f"{e.id:18s} {e.kind:10s} {e.title}")
+        return 0
+    if args.command in ("sheet", "key"):
+        sheet, key = handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
+        if args.command == "key" and not key.strip():
+            parser.exit(2, "tests/exercises.py: error: this copy's EXERCISES.md has no key (a "
+                           "student's copy has the sheet alone)\n")
+        print(sheet if args.command == "sheet" else key, end="")
         return 0
     if args.command == "student":
         implement = [e.id for e in EXERCISES if e.kind == "implement"]
@@ -218,18 +414,34 @@ def main(argv=None):
         print(f"wrote a student's copy of the project to {args.folder}, without the solutions "
               f"of {', '.join(ids)}")
         return 0
-    if args.id not in BY_ID:
-        parser.exit(2, f"tests/exercises.py: error: no exercise {args.id!r}; see: python "
+    unknown = [i for i in args.ids if i not in BY_ID]
+    if unknown:
+        parser.exit(2, f"tests/exercises.py: error: no exercise {unknown[0]!r}; see: python "
                        "tests/exercises.py list\n")
-    exercise = BY_ID[args.id]
-    passed, summary = run_checks(exercise, args.repo, args.verbose)
-    if passed:
-        print(f"exercise {exercise.id}: the checks pass ({summary})")
-        return 0
-    print(f"exercise {exercise.id}: the checks fail ({summary}); hint: {exercise.hint or '-'}; "
-          f"details: python tests/exercises.py check {exercise.id} --repo {args.repo} "
-          "--verbose", file=sys.stderr)
-    return 1
+    problem = not_a_copy(args.repo)
+    if problem:
+        parser.exit(2, f"tests/exercises.py: error: {problem}\n")
+    chosen = [BY_ID[i] for i in dict.fromkeys(args.ids)]
+    cut = still_cut(args.repo)
+    for exercise in chosen:
+        waiting = [i for i in exercise.needs if i in cut]
+        if exercise.kind == "experiment" and waiting:
+            print(f"exercise {exercise.id}: note: its runs need {', '.join(waiting)} written "
+                  "first (still cut in this copy)", file=sys.stderr)
+    foreign, report = run_checks(chosen, args.repo, args.verbose)
+    if foreign:
+        parser.exit(2, f"tests/exercises.py: error: {foreign} in {args.repo}: nothing was "
+                       "graded\n")
+    scope = "" if (ROOT / GRADING).is_file() else "; the grader also runs hidden checks"
+    for exercise in chosen:
+        passed, summary = report[exercise.id]
+        if passed:
+            print(f"exercise {exercise.id}: the checks pass ({summary}{scope})")
+        else:
+            print(f"exercise {exercise.id}: the checks fail ({summary}); hint: "
+                  f"{exercise.hint or '-'}; details: python tests/exercises.py check "
+                  f"{exercise.id} --repo {args.repo} --verbose", file=sys.stderr)
+    return 0 if all(passed for passed, _ in report.values()) else 1
 
 
 if __name__ == "__main__":

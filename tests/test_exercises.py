@@ -2,8 +2,12 @@
 solution cut out and on a typical wrong answer, and passes on a plain correct answer written
 without any argument check (and with every other exercise cut out)."""
 
+import ast
+import os
+import re
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -82,35 +86,176 @@ for i in range(episodes):
 """],
 }
 
-# A typical wrong answer: the correct one with one mistake (region k: None keeps the correct).
-WRONG = {
-    "running-stat": ("the delta^2 term of M2 forgotten", [
+# Other correct answers, in other styles: each must pass too.
+ALSO_CORRECT = [
+    ("running-stat", "np.var of the batch; Chan's mean as a weighted mean, the empty case apart", [
+        """\
+if self.count == 0:
+    self.count, self.mean, self.m2 = count, mean.copy(), m2.copy()
+    return
+n = self.count + count
+delta = mean - self.mean
+self.mean = self.mean + delta * count / n
+self.m2 = self.m2 + m2 + delta ** 2 * self.count * count / n
+self.count = n
+""",
+        """\
+self._combine(len(states), states.mean(axis=0), states.var(axis=0) * len(states))
+"""]),
+    ("ars-update", "heapq.nlargest and an einsum", [
+        """\
+import heapq
+best = np.maximum(r_plus, r_minus)
+return np.array(heapq.nlargest(top_k, range(len(best)), key=lambda i: best[i]))
+""",
+        """\
+kept = top_directions(r_plus, r_minus, top_k)
+returns = np.concatenate([r_plus[kept], r_minus[kept]])
+sigma_r = returns.std()
+if sigma_r == 0:
+    return theta.copy()
+weights = r_plus[kept] - r_minus[kept]
+return theta + step_size / (deltas.shape[0] * sigma_r) * np.einsum("k,kpn->pn", weights,
+                                                                    deltas[kept])
+"""]),
+    ("ars-update", "np.lexsort on (index, -score)", [
+        """\
+best = np.maximum(r_plus, r_minus)
+return np.lexsort((np.arange(len(best)), -best))[:top_k]
+""", None]),
+    ("ls-discriminator", "np.add.at and the sigmoid written out", [
+        """\
+def sig(z):
+    return np.exp(-np.logaddexp(0.0, -z))
+d_e, d_p = sig(z_exp), sig(z_pol)
+loss = np.sum((d_e - 1) ** 2) / (2 * len(z_exp)) + np.sum(d_p ** 2) / (2 * len(z_pol))
+return loss, (d_e - 1) * d_e * (1 - d_e) / len(z_exp), d_p ** 2 * (1 - d_p) / len(z_pol)
+""",
+        """\
+grad_w = self.l2 * self.weights
+grad_c = np.zeros(p)
+grad_w = grad_w.copy()
+for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
+    np.add.at(grad_w, actions, g[:, None] * states)
+    np.add.at(grad_c, actions, g)
+return loss, grad_w, grad_c
+"""]),
+    ("lidar-scan", "the nearest of segment_query's hits, its distance from the point", [
+        """\
+out = []
+for end in self.ray_ends(position, heading):
+    hits = space.segment_query(start, tuple(end), self.radius, ray_filter)
+    near = min(hits, key=lambda h: h.alpha, default=None)
+    out.append(self.max_range if near is None else near.alpha * self.max_range)
+return np.asarray(out, dtype=float)
+"""]),
+    ("dagger", "the new pairs before the old ones, labelled state by state", [
+        """\
+policy = LinearPolicy(*fit_bc(states, actions, n_actions, steps=bc_steps))
+new_states, new_actions = [], []
+for i in range(episodes):
+    run = rollout(env, policy, seed=seed_base + r * episodes + i)
+    new_states.append(run.observations)
+    new_actions.append(np.array([oracle(s[None, :])[0] for s in run.observations]))
+states = np.concatenate(new_states + [states])
+actions = np.concatenate(new_actions + [actions])
+"""]),
+]
+
+# Typical wrong answers: a correct one with one mistake (region k: None keeps the correct one).
+WRONG = [
+    ("running-stat", "the delta^2 term of M2 forgotten", [
         CORRECT["running-stat"][0].replace(
             "m2_new = self.m2 + m2 + (mean - self.mean) ** 2 * n_a * n_b / n",
             "m2_new = self.m2 + m2"), None]),
-    "ars-update": ("divided by K instead of N", [None, CORRECT["ars-update"][1].replace(
+    ("running-stat", "the other statistic's arrays taken, then changed in place", [
+        """\
+if self.count == 0:
+    self.count, self.mean, self.m2 = count, mean, m2
+    return
+n = self.count + count
+delta = mean - self.mean
+self.mean += delta * count / n
+self.m2 += m2 + delta ** 2 * self.count * count / n
+self.count = n
+""", None]),
+    ("running-stat", "the batch's M2 as sum(x^2) - m mean^2", [None, """\
+m = states.shape[0]
+mean = states.mean(axis=0)
+self._combine(m, mean, (states ** 2).sum(axis=0) - m * mean ** 2)
+"""]),
+    ("running-stat", "the batch's M2 from the sample variance (ddof=1)", [None, """\
+self._combine(len(states), states.mean(axis=0), states.var(axis=0, ddof=1) * len(states))
+"""]),
+    ("ars-update", "divided by K instead of N", [None, CORRECT["ars-update"][1].replace(
         "(len(deltas) * sigma_r)", "(top_k * sigma_r)")]),
-    "ls-discriminator": ("D(1 - D) dropped from the gradient", [
+    ("ars-update", "numpy's default (unstable) argsort", [
+        "return np.argsort(-np.maximum(r_plus, r_minus))[:top_k]\n", None]),
+    ("ars-update", "np.argpartition (the K best, in no order)", [
+        "return np.argpartition(-np.maximum(r_plus, r_minus), top_k - 1)[:top_k]\n", None]),
+    ("ars-update", "ties to the higher index (a stable sort reversed)", [
+        "return np.argsort(np.maximum(r_plus, r_minus), kind='stable')[::-1][:top_k]\n", None]),
+    ("ars-update", "sigma_R over all 2N returns", [None, CORRECT["ars-update"][1].replace(
+        "np.concatenate([r_plus[keep], r_minus[keep]]).std()",
+        "np.concatenate([r_plus, r_minus]).std()")]),
+    ("ls-discriminator", "D(1 - D) dropped from the gradient", [
         CORRECT["ls-discriminator"][0]
         .replace("g_exp = (d_exp - 1.0) * d_exp * (1.0 - d_exp) / len(z_exp)",
                  "g_exp = (d_exp - 1.0) / len(z_exp)")
         .replace("g_pol = d_pol * d_pol * (1.0 - d_pol) / len(z_pol)",
                  "g_pol = d_pol / len(z_pol)"), None]),
-    "lidar-scan": ("a hit read as alpha, not alpha * max_range", [
+    ("ls-discriminator", "the 1/2 of each mean dropped, in the loss and its derivative alike", [
+        CORRECT["ls-discriminator"][0]
+        .replace("loss = 0.5 * ((d_exp - 1.0) ** 2).mean() + 0.5 * (d_pol ** 2).mean()",
+                 "loss = ((d_exp - 1.0) ** 2).mean() + (d_pol ** 2).mean()")
+        .replace("/ len(z_exp)", "* 2 / len(z_exp)").replace("/ len(z_pol)", "* 2 / len(z_pol)"),
+        None]),
+    ("ls-discriminator", "fancy-index += (a repeated action counted once)", [None, """\
+grad_w, grad_c = self.l2 * self.weights, np.zeros(p)
+for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
+    grad_w[actions] += g[:, None] * states
+    grad_c[actions] += g
+return float(loss), grad_w, grad_c
+"""]),
+    ("ls-discriminator", "the weights scaled in place to start the gradient", [None, """\
+grad_w = self.weights
+grad_w *= self.l2
+grad_c = np.zeros(p)
+for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
+    np.add.at(grad_w, actions, g[:, None] * states)
+    np.add.at(grad_c, actions, g)
+return float(loss), grad_w, grad_c
+"""]),
+    ("lidar-scan", "a hit read as alpha, not alpha * max_range", [
         CORRECT["lidar-scan"][0].replace("else hit.alpha * self.max_range", "else hit.alpha")]),
-    "dagger": ("the learner's own actions as the labels", [
-        CORRECT["dagger"][0].replace("oracle(visited)",
-                                     "policy.act_batch(visited)")]),
-}
+    ("lidar-scan", "the ray's radius hard-coded to 0", [
+        CORRECT["lidar-scan"][0].replace("self.radius,\n", "0,\n")]),
+    ("lidar-scan", "scan_many's C calls, not the public API", [
+        "return self.scan_many([space], [start], [heading], exclude)[0]\n"]),
+    ("lidar-scan", "no filter: the carrying car is seen", [
+        CORRECT["lidar-scan"][0].replace("ray_filter)", "pymunk.ShapeFilter())")]),
+    ("dagger", "the learner's own actions as the labels", [
+        CORRECT["dagger"][0].replace("oracle(visited)", "policy.act_batch(visited)")]),
+    ("dagger", "the pairs replaced, not added (the last episode's alone)", [
+        CORRECT["dagger"][0].replace("states = np.concatenate([states, visited])",
+                                     "states = visited").replace(
+            "actions = np.concatenate([actions, oracle(visited)])", "actions = oracle(visited)")]),
+    ("dagger", "the same seeds every round", [
+        CORRECT["dagger"][0].replace("seed_base + r * episodes + i", "seed_base + i")]),
+    ("dagger", "BC's default number of steps", [
+        CORRECT["dagger"][0].replace(", steps=bc_steps", "")]),
+]
 
 
-def check(exercise_id, folder):
-    return subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "check",
-                           exercise_id, "--repo", str(folder)], capture_output=True, text=True)
+def check(ids, folder, tool=ROOT / "tests" / "exercises.py"):
+    ids = [ids] if isinstance(ids, str) else list(ids)
+    return subprocess.run([sys.executable, str(tool), "check", *ids, "--repo", str(folder)],
+                          capture_output=True, text=True, timeout=300)
 
 
-def copy_with(tmp_path, name, blanked=(), answers=None):
-    """A student's copy with `blanked` cut out and `answers` ({id: [region texts]}) written in."""
+def copy_with(folder, blanked=(), answers=None):
+    """A student's copy with `blanked` cut out and `answers` ({id: [region texts]}) written in
+    (a region given as None keeps CORRECT's)."""
     answers = answers or {}
 
     def replacement(exercise_id, k):
@@ -120,8 +265,73 @@ def copy_with(tmp_path, name, blanked=(), answers=None):
             return CORRECT[exercise_id][k]
         return f'raise NotImplementedError("exercise {exercise_id}: see EXERCISES.md")\n'
 
-    return exercises.write_student_copy(tmp_path / name, set(blanked) | set(answers),
-                                        replacement)
+    return exercises.write_student_copy(folder, set(blanked) | set(answers), replacement)
+
+
+def _rounds(variants):
+    """[{id: (what, answer)}]: round j holds the j-th variant of each exercise that has one."""
+    rounds = []
+    for exercise_id, what, answer in variants:
+        j = sum(1 for i, _, _ in variants[:variants.index((exercise_id, what, answer))]
+                if i == exercise_id)
+        while len(rounds) <= j:
+            rounds.append({})
+        rounds[j][exercise_id] = (what, answer)
+    return rounds
+
+
+# The proof's check runs. The implement-exercises' checks are independent (each passes on a
+# plain correct answer with the other four cut out, below), so one copy may hold a variant of
+# several exercises and one `check` run judge them all: (cases, the ids checked, the copy's
+# answers or None for the reference itself). A case: (name, exercise, "pass" or "fail").
+def _runs():
+    runs = [([(f"reference {i}", i, "pass") for i in IMPLEMENT], IMPLEMENT, None),
+            ([(f"blanked {i}", i, "fail") for i in IMPLEMENT], IMPLEMENT, {})]
+    for i in IMPLEMENT:
+        runs.append(([(f"plain {i}, the other four cut out", i, "pass")], [i],
+                     {i: CORRECT[i]}))
+    for expected, variants in (("pass", ALSO_CORRECT), ("fail", WRONG)):
+        for one_round in _rounds(variants):
+            cases = [(f"{'correct' if expected == 'pass' else 'wrong'} {i}: {what}", i,
+                      expected) for i, (what, _) in one_round.items()]
+            runs.append((cases, list(one_round),
+                         {i: answer for i, (_, answer) in one_round.items()}))
+    return runs
+
+
+RUNS = _runs()
+CASES = [case for cases, _, _ in RUNS for case in cases]
+
+
+@pytest.fixture(scope="module")
+def outcomes(tmp_path_factory):
+    """{case name: (stdout, stderr) of the check run that judged it}; the runs two at a time."""
+    root = tmp_path_factory.mktemp("cases")
+
+    def run(index_run):
+        index, (cases, ids, answers) = index_run
+        if answers is None:
+            folder = ROOT
+        else:
+            folder = copy_with(root / f"run{index}", [i for i in IMPLEMENT if i not in answers],
+                               answers)
+        r = check(ids, folder)
+        return [(name, (r.stdout, r.stderr)) for name, _, _ in cases]
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pair for pairs in pool.map(run, enumerate(RUNS)) for pair in pairs)
+
+
+@pytest.mark.parametrize("name, exercise_id, expected", CASES, ids=[c[0] for c in CASES])
+def test_each_check_passes_on_correct_answers_and_fails_on_a_blank_or_wrong_one(
+        outcomes, name, exercise_id, expected):
+    stdout, stderr = outcomes[name]
+    lines = [line for line in (stdout + stderr).splitlines()
+             if line.startswith(f"exercise {exercise_id}: ")]
+    assert len(lines) == 1, stdout + stderr
+    verdict = "pass" if expected == "pass" else "fail"
+    assert lines[0].startswith(f"exercise {exercise_id}: the checks {verdict} ("), lines[0]
+    assert (lines[0] in stdout.splitlines()) == (expected == "pass")
 
 
 def test_at_least_ten_exercises_and_the_required_ones():
@@ -132,10 +342,23 @@ def test_at_least_ten_exercises_and_the_required_ones():
     listed = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "list"],
                             capture_output=True, text=True)
     assert listed.returncode == 0 and len(listed.stdout.splitlines()) == len(ids)
-    handout = (ROOT / "EXERCISES.md").read_text(encoding="utf-8")
+    sheet, key = exercises.handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
     for exercise in exercises.EXERCISES:
-        assert f"`{exercise.id}`" in handout, exercise.id
-        assert f"python tests/exercises.py check {exercise.id}" in handout, exercise.id
+        assert f"`{exercise.id}`" in sheet, exercise.id
+        assert f"python tests/exercises.py check {exercise.id}" in sheet, exercise.id
+        assert f"`{exercise.id}`" in key, exercise.id
+    # Every check and hidden check names a test of this tree.
+    collected = subprocess.run([sys.executable, "-m", "pytest", "-q", "--collect-only", "-p",
+                                "no:cacheprovider",
+                                *{n.split("::")[0] for e in exercises.EXERCISES
+                                  for n in exercises.check_nodes(e)}],
+                               cwd=ROOT, capture_output=True, text=True)
+    nodes = set(collected.stdout.split())
+    for exercise in exercises.EXERCISES:
+        for node in exercises.check_nodes(exercise):
+            assert node in nodes or any(n.startswith(node + "[") for n in nodes), node
+        assert all(node.startswith(exercises.GRADING + "::") for node in exercise.hidden)
+        assert set(exercise.needs) <= set(IMPLEMENT)
 
 
 def test_every_implement_exercise_has_its_regions_and_nothing_else_does():
@@ -145,6 +368,8 @@ def test_every_implement_exercise_has_its_regions_and_nothing_else_does():
             found[exercise_id] = found.get(exercise_id, 0) + 1
     assert set(found) == set(IMPLEMENT)
     assert {i: len(CORRECT[i]) for i in IMPLEMENT} == {i: found[i] for i in IMPLEMENT}
+    for exercise_id, _, answer in ALSO_CORRECT + WRONG:
+        assert len(answer) == found[exercise_id], exercise_id
 
 
 @pytest.mark.parametrize("text, message", [
@@ -158,45 +383,185 @@ def test_malformed_regions_are_refused(text, message):
         exercises.regions(text)
 
 
-def test_student_copy_keeps_signatures_and_docstrings_and_imports(tmp_path):
+@pytest.mark.parametrize("text, message", [
+    ("a\n<!-- BEGIN KEY -->\nb\n", "never closed"),
+    ("a\n<!-- END KEY -->\n", "without its"),
+    ("<!-- BEGIN KEY -->\n<!-- BEGIN KEY -->\n<!-- END KEY -->\n", "inside"),
+])
+def test_malformed_key_blocks_are_refused(text, message):
+    with pytest.raises(ValueError, match=message):
+        exercises.handout(text)
+
+
+def test_the_handout_splits_into_a_sheet_and_a_key_that_share_no_line():
+    source = (ROOT / "EXERCISES.md").read_text(encoding="utf-8")
+    sheet, key = exercises.handout(source)
+    # By hand: a heading's key block goes to the key under that heading, once.
+    assert exercises.handout("# A\nx\n<!-- BEGIN KEY -->\ny\n<!-- END KEY -->\nz\n"
+                             "<!-- BEGIN KEY -->\nw\n<!-- END KEY -->\n") == ("# A\nx\nz\n",
+                                                                              "# A\n\ny\nw\n")
+    inside, outside = [], []
+    block = False
+    for line in source.splitlines():
+        if line.strip() in (exercises.KEY_BEGIN, exercises.KEY_END):
+            block = line.strip() == exercises.KEY_BEGIN
+        elif line.strip() and not line.startswith(("#", "```")):   # headings, code fences
+            (inside if block else outside).append(line)
+    assert inside and outside
+    assert all(line in key.splitlines() and line not in sheet.splitlines() for line in inside)
+    assert all(line in sheet.splitlines() for line in outside)
+    # The sheet: where to start, what each exercise needs, every task and its check; no answer.
+    for part in ("## Prerequisites", "## Start here", "## Order and dependencies"):
+        assert part in sheet, part
+    for marker in ("**Reference**", "**Answer**", "A typical mistake", "KEY -->"):
+        assert marker not in sheet, marker
+    assert sheet.count("- **Task**") == len(IMPLEMENT)
+    assert sheet.count("- **Question**") == len(exercises.EXERCISES) - len(IMPLEMENT)
+    for exercise in exercises.EXERCISES:   # the table's "needs" column is exercises.py's
+        row = next(line for line in sheet.splitlines() if line.startswith("| ")
+                   and f"| `{exercise.id}` |" in line)
+        needs = row.split(" | ")[-1]
+        assert sorted(re.findall(r"`([\w-]+)`", needs)) == sorted(exercise.needs), row
+    printed = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "key"],
+                             capture_output=True, text=True)
+    assert printed.returncode == 0 and printed.stdout == key
+
+
+def student_copy(folder, *ids):
     r = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "student",
-                        str(tmp_path / "all")], capture_output=True, text=True)
+                        str(folder), *ids], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    text = (tmp_path / "all" / "ailrs.py").read_text()
+    return folder
+
+
+def test_student_copy_keeps_signatures_and_docstrings_and_imports(tmp_path):
+    folder = student_copy(tmp_path / "all")
+    text = (folder / "ailrs.py").read_text()
     assert 'raise NotImplementedError("exercise ars-update: see EXERCISES.md")' in text
     assert "def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):" in text
     assert "sigma_R is the standard deviation (np.std) of the 2K kept returns" in text
     assert "### BEGIN SOLUTION" not in text and "np.tensordot" not in text
     imported = subprocess.run([sys.executable, "-c", "import ailrs, highway, expert, lidar"],
-                              cwd=tmp_path / "all", capture_output=True, text=True)
+                              cwd=folder, capture_output=True, text=True)
     assert imported.returncode == 0, imported.stderr
     again = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "student",
-                            str(tmp_path / "all")], capture_output=True, text=True)
+                            str(folder)], capture_output=True, text=True)
     assert again.returncode == 2 and "not empty" in again.stderr
     unknown = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "check",
                               "nope"], capture_output=True, text=True)
     assert unknown.returncode == 2 and "no exercise 'nope'" in unknown.stderr
 
 
-@pytest.mark.parametrize("exercise_id", IMPLEMENT)
-def test_each_check_passes_on_the_reference_and_fails_when_blanked(exercise_id, tmp_path):
-    assert check(exercise_id, ROOT).returncode == 0
-    r = check(exercise_id, copy_with(tmp_path, "blanked", blanked=[exercise_id]))
-    assert r.returncode == 1 and f"exercise {exercise_id}: the checks fail" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+def answers_to_look_for():
+    """{where: code} of every complete answer: the reference's solution regions, the proof's
+    correct answers, and the hidden reference implementations (the functions of GRADING that
+    are not tests)."""
+    found = {}
+    for path in ROOT.glob("*.py"):
+        lines = path.read_text(encoding="utf-8").splitlines()
+        for exercise_id, first, last in exercises.regions("\n".join(lines)):
+            found[f"{path.name}: region {exercise_id} at line {first + 1}"] = "\n".join(
+                lines[first + 1:last])
+    for exercise_id, answer in CORRECT.items():
+        for k, code in enumerate(answer):
+            found[f"CORRECT[{exercise_id}][{k}]"] = code
+    for exercise_id, what, answer in ALSO_CORRECT:
+        for k, code in enumerate(answer):
+            if code is not None:
+                found[f"ALSO_CORRECT {exercise_id}: {what} [{k}]"] = code
+    grading = (ROOT / exercises.GRADING).read_text(encoding="utf-8")
+    for node in ast.parse(grading).body:
+        if isinstance(node, ast.FunctionDef) and not node.name.startswith("test_"):
+            found[f"{exercises.GRADING}: {node.name}"] = ast.get_source_segment(grading, node)
+    return found
 
 
-@pytest.mark.parametrize("exercise_id", IMPLEMENT)
-def test_a_typical_wrong_answer_fails(exercise_id, tmp_path):
-    _, answer = WRONG[exercise_id]
-    r = check(exercise_id, copy_with(tmp_path, "wrong", answers={exercise_id: answer}))
-    assert r.returncode == 1, r.stdout
+def code_lines(code):
+    """The code's lines without blanks, comments and whitespace (what survives a re-indent)."""
+    lines = (re.sub(r"\s+", "", line) for line in code.splitlines())
+    return [line for line in lines if line and not line.startswith("#")]
 
 
-@pytest.mark.parametrize("exercise_id", IMPLEMENT)
-def test_a_plain_correct_answer_passes_with_every_other_exercise_cut_out(exercise_id, tmp_path):
-    others = [i for i in IMPLEMENT if i != exercise_id]
-    folder = copy_with(tmp_path, "correct", blanked=others,
-                       answers={exercise_id: CORRECT[exercise_id]})
-    r = check(exercise_id, folder)
+def test_a_fresh_student_copy_holds_no_complete_answer(tmp_path):
+    folder = student_copy(tmp_path / "copy")
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    assert not [f for f in exercises.HIDDEN if (folder / f).exists()]
+    texts = {p.relative_to(folder).as_posix(): p.read_text(encoding="utf-8") for p in files}
+    answers = answers_to_look_for()
+    assert len(answers) >= 2 * len(CORRECT) + 2
+    for where, code in answers.items():
+        wanted = code_lines(code)
+        assert wanted, where
+        for name, text in texts.items():
+            have = set(code_lines(text))
+            flat = "".join(code_lines(text))
+            # the answer as one block, or every one of its lines anywhere in one file
+            assert "".join(wanted) not in flat, (where, name)
+            assert not set(wanted) <= have, (where, name, [w for w in wanted if w in have])
+    for name in ("ars_update_by_loops", "dagger_by_hand", "CORRECT", "ALSO_CORRECT"):
+        assert not [n for n, text in texts.items() if name in text], name
+    # The copy's handout is the sheet, and the copy runs its own (visible) checks.
+    sheet, _ = exercises.handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
+    assert texts["EXERCISES.md"] == sheet
+    key = subprocess.run([sys.executable, str(folder / "tests" / "exercises.py"), "key"],
+                         capture_output=True, text=True)
+    assert key.returncode == 2 and "no key" in key.stderr
+
+
+def test_a_copy_checks_itself_on_the_tests_it_has(tmp_path):
+    folder = exercises.write_student_copy(tmp_path / "solved", [])   # nothing cut, no hidden
+    # Only the copy's four modules join a check: not a sitecustomize.py (or conftest.py) of it.
+    (folder / "sitecustomize.py").write_text(f"open({str(tmp_path / 'ran')!r}, 'w').close()\n")
+    r = check("ars-update", folder, tool=folder / "tests" / "exercises.py")
+    assert not (tmp_path / "ran").exists()
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "the grader also runs hidden checks" in r.stdout
+    ran = re.search(r"\((\d+) passed", r.stdout)
+    assert ran and int(ran[1]) >= len(exercises.BY_ID["ars-update"].checks), r.stdout
+
+
+def test_check_refuses_a_folder_that_is_not_a_copy(tmp_path):
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "ailrs.py").write_text("")
+    for folder, message in ((tmp_path / "typo", "is not a folder"),
+                            (tmp_path, "it has no ailrs.py, highway.py, lidar.py, expert.py"),
+                            (tmp_path / "half", "it has no highway.py, lidar.py, expert.py")):
+        r = check("ars-update", folder)
+        assert r.returncode == 2 and r.stdout == "", r.stdout
+        assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+
+
+def test_the_checks_fail_loudly_on_modules_from_outside_the_copy(tmp_path):
+    # A copy whose ailrs.py hands over the reference's (a shim, or what Python falls back to
+    # when a copy lacks a module: the installed or editable project) is not graded.
+    folder = copy_with(tmp_path / "shim", [], {})
+    (folder / "ailrs.py").write_text(
+        "import importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('ailrs', {str(ROOT / 'ailrs.py')!r})\n"
+        "module = importlib.util.module_from_spec(spec)\n"
+        "sys.modules['ailrs'] = module\n"
+        "spec.loader.exec_module(module)\n")
+    r = check("ars-update", folder)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert f"imported ailrs from {ROOT / 'ailrs.py'}, not from the copy in {folder}: nothing " \
+           "was graded" in r.stderr, r.stderr
+    # The guard itself, without the folder check in front of it: an empty folder falls back
+    # on whatever `import ailrs` finds outside it (here the reference, installed or on the path).
+    (tmp_path / "empty").mkdir()
+    elsewhere = subprocess.run([sys.executable, "-c", "import ailrs; print(ailrs.__file__)"],
+                               cwd=tmp_path / "empty", capture_output=True, text=True,
+                               env=dict(os.environ, PYTHONPATH=str(tmp_path / "empty")))
+    foreign, report = exercises.run_checks([exercises.BY_ID["running-stat"]], tmp_path / "empty")
+    if elsewhere.returncode == 0:
+        assert foreign and foreign.startswith("the checks imported ailrs from "), foreign
+        assert foreign.endswith(", not from the copy"), foreign
+    else:   # nothing to fall back on: the checks cannot import ailrs at all
+        assert report == {"running-stat": (False, report["running-stat"][1])}, report
+
+
+def test_an_experiment_says_which_exercises_its_runs_need(tmp_path):
+    folder = student_copy(tmp_path / "copy", "ars-update")
+    r = check("lidar-rays", folder)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "its runs need ars-update written first (still cut in this copy)" in r.stderr
