@@ -1,6 +1,9 @@
-"""The exercises' checks can fail: each passes on the reference, fails on a copy with its
-solution cut out and on a typical wrong answer, and passes on a plain correct answer written
-without any argument check (and with every other exercise cut out)."""
+"""The exercises' checks can fail, and a student's copy gives nothing away (instructor only:
+never in a student's copy, as nbgrader's hidden tests). Each check passes on the reference,
+fails on a copy with its solution cut out and on typical wrong answers, and passes on plain
+correct answers in other styles written without any argument check (with every other exercise
+cut out); `check` refuses a folder that is not a copy and fails loudly on modules from elsewhere;
+a fresh student's copy holds no complete answer; the handout splits into a sheet and a key."""
 
 import ast
 import os
@@ -270,11 +273,10 @@ def copy_with(folder, blanked=(), answers=None):
 
 def _rounds(variants):
     """[{id: (what, answer)}]: round j holds the j-th variant of each exercise that has one."""
-    rounds = []
+    rounds, seen = [], {}
     for exercise_id, what, answer in variants:
-        j = sum(1 for i, _, _ in variants[:variants.index((exercise_id, what, answer))]
-                if i == exercise_id)
-        while len(rounds) <= j:
+        j = seen[exercise_id] = seen.get(exercise_id, -1) + 1
+        if j == len(rounds):
             rounds.append({})
         rounds[j][exercise_id] = (what, answer)
     return rounds
