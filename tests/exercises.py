@@ -25,7 +25,6 @@ sure that every module the tests imported is the copy's. Standard library only.
 """
 
 import argparse
-import importlib
 import os
 import re
 import shutil
@@ -267,44 +266,41 @@ def still_cut(repo):
 
 
 # ------------------------------------------------------------------ the guard: a pytest plugin
-# run_checks loads this module into the checks' pytest (-p exercises). Before the first test
-# and after the last, every project module must come from the folder named in REPO_VARIABLE
-# (the copy's modules): a copy without a module, or one that loads another, would otherwise be
-# graded on the reference (the installed or the editable one) and pass.
-def foreign_modules(repo):
-    """[(name, file)] of the project's modules that import from outside the folder `repo`."""
+# run_checks loads this module into the checks' pytest (-p exercises). Once the tests are
+# collected (their imports made) and after the last test, every project module imported must
+# come from the folder named in REPO_VARIABLE (the copy's modules): a copy without a module, or
+# one that loads another, would otherwise be graded on the reference (the installed or the
+# editable one) and pass.
+def foreign_modules(folder):
+    """[(name, file)] of the project's modules imported so far from outside `folder`."""
     found = []
     for name in MODULES:
         module = sys.modules.get(name)
-        if module is None:
-            try:
-                module = importlib.import_module(name)
-            except Exception:   # a copy whose module does not import: its checks fail on it
-                continue
-        file = getattr(module, "__file__", None)
-        if file is None or Path(file).resolve().parent != Path(repo).resolve():
+        file = None if module is None else getattr(module, "__file__", None)
+        if module is not None and (file is None
+                                   or Path(file).resolve().parent != Path(folder).resolve()):
             found.append((name, file))
     return found
 
 
-def _guard_message(found, repo):
+def _guard_message(found):
     name, file = found[0]
     return f"the checks imported {name} from {file}, not from the copy"
 
 
-def pytest_sessionstart(session):
-    repo = os.environ.get(REPO_VARIABLE)
-    found = foreign_modules(repo) if repo else []
+def pytest_collection_finish(session):
+    folder = os.environ.get(REPO_VARIABLE)
+    found = foreign_modules(folder) if folder else []
     if found:
         import pytest
-        pytest.exit("exercises guard: " + _guard_message(found, repo), returncode=FOREIGN)
+        pytest.exit("exercises guard: " + _guard_message(found), returncode=FOREIGN)
 
 
 def pytest_sessionfinish(session, exitstatus):
-    repo = os.environ.get(REPO_VARIABLE)
-    found = foreign_modules(repo) if repo else []
+    folder = os.environ.get(REPO_VARIABLE)
+    found = foreign_modules(folder) if folder else []
     if found:
-        print("\nexercises guard: " + _guard_message(found, repo))
+        print("\nexercises guard: " + _guard_message(found))
         session.exitstatus = FOREIGN
 
 
