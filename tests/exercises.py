@@ -1,4 +1,4 @@
-"""The classroom exercises of EXERCISES.md: list them, write a student's copy, check one.
+"""The classroom exercises of EXERCISES.md: list them, write a student's copy, check them.
 
     python tests/exercises.py list                      # one line an exercise: id, kind, title
     python tests/exercises.py student DIR [ID ...]      # a copy of the project in DIR with the
@@ -20,8 +20,8 @@ answer, a plain re-implementation used as the reference, and the proof of the ch
 correct and wrong answers) stay with the instructor; a student's copy has the tests a student
 may read, and its EXERCISES.md is the student sheet (the handout without its key). `check` runs
 the exercise's tests from this tree (copied to a scratch folder, so a student cannot weaken
-them), hidden ones included where this tree has them, against the copy's modules, and makes
-sure that every module the tests imported is the copy's. Standard library only.
+them), hidden ones included where this tree has them, against the copy's four modules alone,
+and makes sure that every module the tests imported is the copy's. Standard library only.
 """
 
 import argparse
@@ -46,7 +46,7 @@ GRADING = "tests/test_grading.py"
 # The handout's key (answers, reference figures, the instructor's notes) lies between these
 # lines of EXERCISES.md; the student sheet is the rest.
 KEY_BEGIN, KEY_END = "<!-- BEGIN KEY -->", "<!-- END KEY -->"
-REPO_VARIABLE = "AILRS_EXERCISE_REPO"   # set by run_checks: the copy the guard holds imports to
+REPO_VARIABLE = "AILRS_EXERCISE_REPO"   # set by run_checks: the folder of the copy's modules
 FOREIGN = 7                             # pytest's exit status when the guard found another copy
 
 
@@ -58,7 +58,7 @@ class Exercise:
     checks: list = field(default_factory=list)   # pytest node ids, relative to the project
     hint: str = ""
     hidden: list = field(default_factory=list)   # node ids in GRADING, run where it exists
-    needs: tuple = ()          # implement-exercises whose code the checks and the runs call
+    needs: tuple = ()          # implement-exercises whose code an experiment's runs call
 
 
 # Every `python ailrs.py` run trains AILRS: it needs these three written first.
