@@ -20,9 +20,9 @@ Three pymunk facts matter for a correct scan:
   builds a Python result object each time, which costs four times the query itself. ``scan``
   makes the same C call directly with one reused result struct (about 0.7 µs a ray instead of
   3), through pymunk's private cffi module: the one place this project reaches past pymunk's
-  public API (see `chipmunk_segment_query` at the end). Where that module lacks the call, the
-  scan takes the public route and reads the same distances; the tests check both routes, and
-  ``scan_reference`` (the public method, written plainly), agree.
+  public API (see `chipmunk_segment_query` at the end). ``scan_reference`` does the same scan
+  through the public method; where pymunk lacks the C call, ``scan`` uses it, and the tests
+  check the two agree.
 * pymunk caches each shape's bounding box and refreshes it only in ``Space.step`` or
   ``Space.reindex_shapes_for_body``. A body teleported by setting ``body.position`` is, until
   then, invisible to segment queries at its new place (and still "seen" at its old one). Pass
@@ -90,24 +90,23 @@ class Lidar:
         """One `scan` in each of many spaces: from ``positions[b]`` facing ``headings[b]`` in
         ``spaces[b]``; array (len(spaces), n_rays). The readings are those of `scan`, with the
         numpy work done once for all the scans (a batch of highway episodes uses this)."""
+        if self._chipmunk is None:   # this pymunk lacks the C call: the public scan, one by one
+            return np.array([self.scan_reference(space, position, heading, exclude)
+                             for space, position, heading in zip(spaces, positions, headings)]
+                            ).reshape(len(spaces), self.n_rays)
         ray_filter = self._filter(exclude)
         starts = [(float(x), float(y)) for x, y in positions]
         rotations = [[[math.cos(h), math.sin(h)], [-math.sin(h), math.cos(h)]] for h in headings]
         # The heading-0 fan rotated into every heading (as `ray_ends` does it, one at a time).
         ends = np.matmul(self._fan, np.array(rotations)) + np.array(starts)[:, None, :]
-        radius, out = self.radius, []
-        # One segment query a ray, reading the fraction `alpha` of the ray travelled before the
-        # first shape it hits, 1.0 where it hits none.
-        if self._chipmunk is None:   # pymunk's public API: a Python result object a ray
-            for space, start, fan in zip(spaces, starts, ends.tolist()):
-                hits = (space.segment_query_first(start, end, radius, ray_filter) for end in fan)
-                out.append([1.0 if hit is None else hit.alpha for hit in hits])
-        else:   # the same C call, made directly: it returns the shape hit (NULL for none)
-            query, hit = self._chipmunk  # and fills `hit.alpha`
-            for space, start, fan in zip(spaces, starts, ends.tolist()):
-                space_ptr = space._space
-                out.append([hit.alpha if query(space_ptr, start, end, radius, ray_filter, hit)
-                            else 1.0 for end in fan])
+        query, hit, radius = *self._chipmunk, self.radius
+        out = []
+        # One segment query a ray: chipmunk returns the first shape hit (NULL for none) and
+        # fills `hit.alpha`, the fraction of the segment travelled before hitting it.
+        for space, start, fan in zip(spaces, starts, ends.tolist()):
+            space_ptr = space._space
+            out.append([hit.alpha if query(space_ptr, start, end, radius, ray_filter, hit)
+                        else 1.0 for end in fan])
         return np.array(out, dtype=np.float64).reshape(len(starts), self.n_rays) * self.max_range
 
     def scan_reference(self, space, position, heading, exclude=0, moved=()):
@@ -140,10 +139,11 @@ def chipmunk_segment_query():
     private cffi module, or None where this pymunk does not offer them.
 
     The only call into pymunk's internals in this project. pymunk 7.4 (the version setup.cfg
-    installs) has it; another pymunk may not, and then `Lidar.scan_many` takes the public
-    ``Space.segment_query_first`` instead: the same C query, the same readings, slower (a
-    batch of highway episodes steps at about half the speed). ``Space._space``, the
-    C pointer `scan_many` passes, comes with the same module.
+    installs) has it; another pymunk may not, and then `Lidar.scan_many` scans with
+    `scan_reference`, through the public ``Space.segment_query_first``: the same C query, the
+    same readings up to the rounding of the rays' end points, slower (a batch of highway
+    episodes steps at about 1.6 to 1.9 times the time). ``Space._space``, the C pointer
+    `scan_many` passes, comes with the same module.
     """
     try:
         from pymunk._chipmunk_cffi import ffi, lib
