@@ -219,14 +219,15 @@ def handout(text):
 
 # ------------------------------------------------------------------ a student's copy
 def project_files(root=ROOT):
-    """Every file of the project (relative paths), without caches, virtual envs and runs."""
+    """Every file of the project (relative paths), without caches, virtual envs, runs and
+    tests/golden-here.json (one machine's own bit-for-bit pin, see tests/test_golden.py)."""
     files = []
     for folder, subfolders, names in os.walk(root):
         subfolders[:] = sorted(d for d in subfolders
                                if d not in SKIP and not d.startswith(".venv")
                                and not d.endswith(".egg-info"))
         for name in sorted(names):
-            if not name.endswith((".pyc", ".npz")):
+            if not name.endswith((".pyc", ".npz")) and name != "golden-here.json":
                 files.append(Path(folder, name).relative_to(root))
     return files
 
