@@ -71,6 +71,16 @@ with a leading episode axis and each episode in its own pymunk space, and `Highw
 of one. Episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)``
 stepped with the same actions; the trainer runs its rollouts that way (``env.batch_of(B)``).
 
+Where each part is: a decision step is `HighwayBatch.step`, in five phases, each a method::
+
+    1. the supervisor's decision   _supervisor_decision (the set-speed, and lane changes:
+                                   _command_lane_changes)
+    2. the other drivers           _traffic_decisions (MOBIL: _traffic_lane_changes)
+    3. the physics substeps        _physics (IDM: idm_acceleration; the lane-change manoeuvre:
+                                   _physics_substep; collisions: pymunk, through _sync_many)
+    4. the outcome                 _outcome (the reward: _reward_terms)
+    5. the observation             _observations (the LIDAR: lidar.py)
+
 Run ``python highway.py`` to watch a short drive in the terminal.
 """
 
@@ -478,16 +488,32 @@ class HighwayBatch:
         Returns ``(observations (B, n_obs), rewards (B,), terminated (B,), truncated (B,),
         info)``, info a dict of (B,) arrays; an ended episode's row repeats its last
         observation with reward 0 and both flags False.
+
+        A decision step runs in five phases, each a method below: the supervisor's decision,
+        the other drivers' decisions, the physics substeps, the outcome (counters, reward,
+        termination), and the observation.
         """
-        active = ~self.done
-        everyone = active.all()
+        active = ~self.done                    # the episodes that take this step
         if not active.any():
             raise RuntimeError("call reset() before step(), and again after an episode ends "
                                "(terminated or truncated)")
         actions = self._check_actions(actions, active)
-        c = self.config
+        lane_change, violation = self._supervisor_decision(active, actions)
+        self._traffic_decisions(active)
+        collided, passed = self._physics(active)
+        reward, terms, terminated, truncated = self._outcome(active, lane_change, violation,
+                                                             passed, collided)
+        rows = np.flatnonzero(active)
+        self._obs[rows] = self._observations(rows)
+        return self._obs.copy(), reward, terminated, truncated, self._info(np.arange(self.size),
+                                                                          terms)
 
-        # The supervisor's decision: set-speed or lane-change command for each ego.
+    def _supervisor_decision(self, active, actions):
+        """Phase 1, the paper's decision: each ego's ADAS command changes its cruise set-speed
+        or starts, continues or aborts a lane change. Returns the (B,) masks of the LEFT/RIGHT
+        decisions that are lane changes and of those that are violations (towards a road
+        edge)."""
+        c = self.config
         faster = active & (actions == ACCELERATE)
         if faster.any():
             self.v0[faster, 0] = np.minimum(self.v0[faster, 0] + c["speed_step_kmh"] * KMH,
@@ -503,10 +529,22 @@ class HighwayBatch:
             lane_change, violation = commands & accepted, commands & ~accepted
             self.counters["lane_change_decisions"] += lane_change
             self.counters["violations"] += violation
+        return lane_change, violation
 
+    def _traffic_decisions(self, active):
+        """Phase 2, the other drivers: traffic that left the window comes back at its other end,
+        every vehicle finds its leader (IDM follows it), and MOBIL picks lane changes once a
+        second."""
         self._recycle_traffic(active)
-        self._find_leaders(None if everyone else np.flatnonzero(active))
+        self._find_leaders(None if active.all() else np.flatnonzero(active))
         self._traffic_lane_changes(active & (self.steps % self.mobil_every == 0))
+
+    def _physics(self, active):
+        """Phase 3, ``physics_hz / decision_hz`` substeps of IDM and the lane changes, with
+        pymunk's collision detection. An episode whose ego touches another vehicle stops
+        moving at that substep. Returns the (B,) mask of the episodes that collided and the
+        number of vehicles each ego passed."""
+        everyone = active.all()     # every episode moves: no masks needed (a fast path)
         ahead_before = self.x[:, 1:] > self.x[:, :1]
         running = active.copy()     # not yet touched another vehicle in this decision step
         for substep in range(self.substeps):
@@ -520,13 +558,18 @@ class HighwayBatch:
                 if not running.any():
                     break
         collided = active & self._touched
-        self.steps += active
-
         passed = np.count_nonzero(ahead_before & (self.x[:, 1:] <= self.x[:, :1]), axis=1)
-        passed = np.where(active, passed, 0)
+        return collided, np.where(active, passed, 0)
+
+    def _outcome(self, active, lane_change, violation, passed, collided):
+        """Phase 4: the counters, the reward and its terms (see `_reward_terms`), and whether
+        each episode ended: terminated by a collision, truncated by the time (or distance)
+        limit. Returns (reward, terms, terminated, truncated), each (B,)."""
+        c = self.config
+        self.steps += active
         self.counters["overtakes"] += passed
         lane = self._ego_lanes()
-        changed = active & (lane != self.ego_lane)
+        changed = active & (lane != self.ego_lane)   # a lane change is counted here
         self.counters["lane_changes"] += changed
         self.ego_lane = np.where(changed, lane, self.ego_lane)
         self.counters["collision"] |= collided
@@ -541,10 +584,7 @@ class HighwayBatch:
         reward = np.zeros(self.size)
         for key in REWARD_TERMS:    # in this order, as a plain sum of the terms would add them
             reward = reward + terms[key]
-        rows = np.flatnonzero(active)
-        self._obs[rows] = self._observations(rows)
-        return self._obs.copy(), reward, terminated, truncated, self._info(np.arange(self.size),
-                                                                          terms)
+        return reward, terms, terminated, truncated
 
     def _check_actions(self, actions, active):
         """``actions`` as an int64 array (B,); ValueError naming a bad one of a running episode."""
@@ -684,13 +724,20 @@ class HighwayBatch:
         follower = np.argmin(behind, axis=2)
         v_me, v0_me = v[:, me], v0[:, me]
         b, r = np.arange(len(rows))[:, None], np.arange(2 * n)
+        # IDM's acceleration in the side lane, behind that lane's leader; and the new
+        # follower's, behind the vehicle that moved in front of it.
         acc_new = idm_acceleration(v_me, v0_me, ahead[b, r, lead] - CAR_LENGTH, v[b, lead])
         behind_gap = behind[b, r, follower]
         acc_follower = idm_acceleration(v[b, follower], v0[b, follower],
                                         behind_gap - CAR_LENGTH, v_me)
+        # MOBIL's safety criterion: neither the vehicle nor its new follower (if any) would
+        # brake harder than MOBIL_SAFE_BRAKE.
         safe = (acc_new >= -MOBIL_SAFE_BRAKE) & (
             np.isinf(behind_gap) | (acc_follower >= -MOBIL_SAFE_BRAKE))
-        gain = np.where(ok & safe, acc_new - np.tile(acc_now, 2), -np.inf).reshape(-1, 2, n)
+        # MOBIL's incentive criterion (politeness 0): the vehicle's own gain in acceleration,
+        # which must exceed MOBIL_GAIN; the better side of the two wins.
+        incentive = acc_new - np.tile(acc_now, 2)
+        gain = np.where(ok & safe, incentive, -np.inf).reshape(-1, 2, n)
         side = np.argmax(gain, axis=1)  # 0 right, 1 left; ties go right (keep-right habit)
         start = gain[b, side, self._index] > MOBIL_GAIN
         self.lane_to[rows] = np.where(start, lane_from + 2 * side - 1, lane_to)
