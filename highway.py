@@ -77,7 +77,7 @@ Where each part is: a decision step is `HighwayBatch.step`, in five phases, each
                                    _command_lane_changes)
     2. the other drivers           _traffic_decisions (MOBIL: _traffic_lane_changes)
     3. the physics substeps        _physics (IDM: idm_acceleration; the lane-change manoeuvre:
-                                   _physics_substep; collisions: pymunk, through _sync_many)
+                                   _physics_substep; collisions: pymunk, see PymunkWorld)
     4. the outcome                 _outcome (the reward: _reward_terms)
     5. the observation             _observations (the LIDAR: lidar.py)
 
@@ -351,7 +351,13 @@ class HighwayBatch:
         self.done = np.ones(B, dtype=bool)                 # needs a reset
         self._ever_reset = np.zeros(B, dtype=bool)
         self._obs = np.zeros((B,) + self.observation_space.shape, dtype=np.float32)
-        self._build_spaces()
+        # Rails long enough for the longest episode at top speed, and the traffic beyond it.
+        rail_length = (c["episode_seconds"] * self.v_max + c["traffic_ahead"]
+                       + self.lidar.max_range + 1000.0)
+        self.world = PymunkWorld(B, self.n_vehicles, self.lanes * self.lane_width, rail_length,
+                                 self.dt)
+        self.spaces, self.bodies, self.shapes = (self.world.spaces, self.world.bodies,
+                                                 self.world.shapes)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seeds=None, options=None):
@@ -431,8 +437,8 @@ class HighwayBatch:
         for counter in self.counters.values():
             counter[b] = 0
         self.ego_lane[b] = ego_lane
-        self._sync(b)
-        self._touched[b] = False
+        self.world.sync([b], self.x, self.y, self.heading)
+        self.world.touched[b] = False
         self.done[b] = False
         self._ever_reset[b] = True
         if observe:
@@ -551,13 +557,14 @@ class HighwayBatch:
             self._physics_substep(running, everyone)
             # pymunk needs the poses where a collision may begin and, after the last substep,
             # for the LIDAR (see `_sync_needed`).
-            self._sync_many(np.flatnonzero(running & self._sync_needed(substep == self.substeps - 1)))
-            if self._touched.any():     # pymunk saw an ego touch another vehicle
-                running &= ~self._touched
+            synced = np.flatnonzero(running & self._sync_needed(substep == self.substeps - 1))
+            self.world.sync(synced, self.x, self.y, self.heading)
+            if self.world.touched.any():     # pymunk saw an ego touch another vehicle
+                running &= ~self.world.touched
                 everyone = False
                 if not running.any():
                     break
-        collided = active & self._touched
+        collided = active & self.world.touched
         passed = np.count_nonzero(ahead_before & (self.x[:, 1:] <= self.x[:, :1]), axis=1)
         return collided, np.where(active, passed, 0)
 
@@ -895,103 +902,7 @@ class HighwayBatch:
                 f"{c['traffic_behind'] + c['traffic_ahead']:g} m traffic window, "
                 "minus the ego's clearance)")
 
-    # ------------------------------------------------------------------ the pymunk world
-    def _build_spaces(self):
-        """One pymunk space an episode, for the life of the batch: guard rails and one box per
-        vehicle.
-
-        The other vehicles are kinematic bodies, the ego a dynamic one. numpy holds the true
-        state; after every substep the poses are copied into pymunk in one batched call and
-        the space is stepped, which refreshes the shapes' bounding boxes for the LIDAR and
-        runs the collision detection.
-        """
-        self.spaces, self.bodies, self.shapes, self._pose_rows, self._pose_buffers = [], [], [], [], []
-        self._touched = np.zeros(self.size, dtype=bool)  # set by pymunk: the ego touched a car
-        road = self.lanes * self.lane_width
-        # Rails long enough for the longest episode at top speed, and the traffic beyond it.
-        rail_length = (self.config["episode_seconds"] * self.v_max
-                       + self.config["traffic_ahead"] + self.lidar.max_range + 1000.0)
-        rail_filter = pymunk.ShapeFilter(categories=CAT_RAIL)
-        fields = pymunk.batch.BodyFields
-        pose_fields = fields.ANGLE | fields.POSITION
-        layout = pymunk.batch.get_body_layout(pose_fields)
-        for b in range(self.size):
-            space = pymunk.Space()
-            for y in (0.0, road):
-                rail = pymunk.Segment(space.static_body, (-1.0e4, y), (rail_length, y), 0.0)
-                rail.filter = rail_filter
-                space.add(rail)
-            bodies, shapes = [], []
-            for i in range(self.n_vehicles + 1):  # index 0 is the ego
-                if i == 0:
-                    # The ego is a dynamic body (chipmunk only collides pairs with a dynamic
-                    # body) with a sensor shape (collisions are reported, never resolved).
-                    body = pymunk.Body(1.0, math.inf)
-                else:
-                    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-                shape = pymunk.Poly.create_box(body, (CAR_LENGTH, CAR_WIDTH))
-                shape.filter = pymunk.ShapeFilter(categories=CAT_EGO if i == 0 else CAT_VEHICLE)
-                shape.collision_type = CAT_EGO if i == 0 else CAT_VEHICLE
-                shape.sensor = i == 0
-                body.position = (0.0, -100.0 - 10.0 * i)  # parked off the road until reset
-                space.add(body, shape)
-                bodies.append(body)
-                shapes.append(shape)
-            space.on_collision(CAT_EGO, CAT_VEHICLE, begin=functools.partial(self._on_touch, b))
-            # The batch API writes records in pymunk's own body order: find each vehicle's row.
-            ids = pymunk.batch.Buffer()
-            pymunk.batch.get_space_bodies(space, fields.BODY_ID, ids)
-            native = list(memoryview(ids.int_buf()).cast("P"))
-            rows = np.array([native.index(body.id) for body in bodies])
-            if np.array_equal(rows, np.arange(len(bodies))):
-                rows = slice(0, len(bodies))  # same rows, faster to write
-            current = pymunk.batch.Buffer()
-            pymunk.batch.get_space_bodies(space, pose_fields, current)
-            if b == 0:  # every episode's pose records, in one array (B, bodies, fields)
-                self._pose = np.zeros((self.size, len(native), layout.float_stride))
-            self._pose[b] = np.frombuffer(current.float_buf(), dtype=np.float64).reshape(
-                len(native), layout.float_stride)
-            buffer = pymunk.batch.Buffer()
-            buffer.set_float_buf(self._pose[b])   # pymunk reads episode b's rows from here
-            self.spaces.append(space)
-            self.bodies.append(bodies)
-            self.shapes.append(shapes)
-            self._pose_rows.append(rows)
-            self._pose_buffers.append(buffer)
-        # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
-        # all the episodes are written in three numpy operations.
-        self._same_rows = all(rows == slice(0, self.n_vehicles + 1) for rows in self._pose_rows)
-        self._pose_fields = pose_fields
-        self._col_angle = layout[fields.ANGLE][0]
-        self._col_x = layout[fields.POSITION][0]
-
-    def _sync(self, b):
-        """Copy episode b's numpy poses into its pymunk space, then step it (see `_sync_many`)."""
-        self._sync_many([b])
-
-    def _sync_many(self, episodes):
-        """Copy the numpy poses of `episodes` into their pymunk spaces, then step each.
-
-        Every body has zero velocity, so a step moves nothing. It refreshes each shape's
-        cached bounding box (the LIDAR queries use them) and runs pymunk's collision
-        detection, which calls `_on_touch` if the ego now touches another vehicle.
-        """
-        if len(episodes) == 0:
-            return
-        if self._same_rows:   # the vehicles are the first rows (the rails' static body follows)
-            n = self.n_vehicles + 1
-            self._pose[:, :n, self._col_x] = self.x
-            self._pose[:, :n, self._col_x + 1] = self.y
-            self._pose[:, :n, self._col_angle] = self.heading
-        for b in episodes:
-            if not self._same_rows:
-                rows = self._pose_rows[b]
-                self._pose[b, rows, self._col_x] = self.x[b]
-                self._pose[b, rows, self._col_x + 1] = self.y[b]
-                self._pose[b, rows, self._col_angle] = self.heading[b]
-            pymunk.batch.set_space_bodies(self.spaces[b], self._pose_fields, self._pose_buffers[b])
-            self.spaces[b].step(self.dt)
-
+    # ------------------------------------------------------------------ pymunk
     def _sync_needed(self, last_substep):
         """(B,) bool: the episodes whose pymunk space must get this substep's poses.
 
@@ -1006,9 +917,6 @@ class HighwayBatch:
         dx = self.x[:, 1:] - self.x[:, :1]
         dy = self.y[:, 1:] - self.y[:, :1]
         return np.any(dx * dx + dy * dy < CONTACT_RADIUS ** 2, axis=1)
-
-    def _on_touch(self, b, arbiter, space, data):
-        self._touched[b] = True
 
     # ------------------------------------------------------------------ rendering
     def render(self, b=0):
@@ -1050,6 +958,100 @@ class HighwayBatch:
         # Pickling keeps the configuration, not the episodes: the copy must be reset first.
         # (pymunk spaces are not copied bit-exactly; rebuilding keeps runs deterministic.)
         return (_make_batch, (self.size, self.render_mode, self.config))
+
+
+class PymunkWorld:
+    """PLUMBING: the pymunk side of a batch. One pymunk space an episode, for the life of the
+    batch, with the guard rails and one box per vehicle (index 0 the ego).
+
+    numpy holds the true state. `sync` copies episodes' poses into their spaces and steps
+    each: every body has zero velocity, so a step moves nothing, but it refreshes the shapes'
+    cached bounding boxes (the LIDAR's segment queries use them) and runs pymunk's collision
+    detection, which sets ``touched[b]`` when episode b's ego touches another vehicle (the
+    batch clears it at reset). The other vehicles are kinematic bodies; the ego is a dynamic
+    body (chipmunk only collides pairs with a dynamic body) with a sensor shape (collisions are
+    reported, never resolved).
+    """
+
+    def __init__(self, size, n_vehicles, road_width, rail_length, dt):
+        self.dt = dt
+        self.n_bodies = n_vehicles + 1
+        self.spaces, self.bodies, self.shapes = [], [], []
+        self._pose_rows, self._pose_buffers = [], []
+        self.touched = np.zeros(size, dtype=bool)
+        rail_filter = pymunk.ShapeFilter(categories=CAT_RAIL)
+        fields = pymunk.batch.BodyFields
+        pose_fields = fields.ANGLE | fields.POSITION
+        layout = pymunk.batch.get_body_layout(pose_fields)
+        for b in range(size):
+            space = pymunk.Space()
+            for y in (0.0, road_width):
+                rail = pymunk.Segment(space.static_body, (-1.0e4, y), (rail_length, y), 0.0)
+                rail.filter = rail_filter
+                space.add(rail)
+            bodies, shapes = [], []
+            for i in range(self.n_bodies):
+                if i == 0:
+                    body = pymunk.Body(1.0, math.inf)
+                else:
+                    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+                shape = pymunk.Poly.create_box(body, (CAR_LENGTH, CAR_WIDTH))
+                shape.filter = pymunk.ShapeFilter(categories=CAT_EGO if i == 0 else CAT_VEHICLE)
+                shape.collision_type = CAT_EGO if i == 0 else CAT_VEHICLE
+                shape.sensor = i == 0
+                body.position = (0.0, -100.0 - 10.0 * i)  # parked off the road until reset
+                space.add(body, shape)
+                bodies.append(body)
+                shapes.append(shape)
+            space.on_collision(CAT_EGO, CAT_VEHICLE, begin=functools.partial(self._on_touch, b))
+            # The batch API writes records in pymunk's own body order: find each vehicle's row.
+            ids = pymunk.batch.Buffer()
+            pymunk.batch.get_space_bodies(space, fields.BODY_ID, ids)
+            native = list(memoryview(ids.int_buf()).cast("P"))
+            rows = np.array([native.index(body.id) for body in bodies])
+            if np.array_equal(rows, np.arange(len(bodies))):
+                rows = slice(0, len(bodies))  # same rows, faster to write
+            current = pymunk.batch.Buffer()
+            pymunk.batch.get_space_bodies(space, pose_fields, current)
+            if b == 0:  # every episode's pose records, in one array (B, bodies, fields)
+                self._pose = np.zeros((size, len(native), layout.float_stride))
+            self._pose[b] = np.frombuffer(current.float_buf(), dtype=np.float64).reshape(
+                len(native), layout.float_stride)
+            buffer = pymunk.batch.Buffer()
+            buffer.set_float_buf(self._pose[b])   # pymunk reads episode b's rows from here
+            self.spaces.append(space)
+            self.bodies.append(bodies)
+            self.shapes.append(shapes)
+            self._pose_rows.append(rows)
+            self._pose_buffers.append(buffer)
+        # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
+        # all the episodes are written in three numpy operations.
+        self._same_rows = all(rows == slice(0, self.n_bodies) for rows in self._pose_rows)
+        self._pose_fields = pose_fields
+        self._col_angle = layout[fields.ANGLE][0]
+        self._col_x = layout[fields.POSITION][0]
+
+    def sync(self, episodes, x, y, heading):
+        """Copy the poses (x, y, heading: (B, vehicles + 1) arrays) of `episodes` into their
+        spaces, then step each."""
+        if len(episodes) == 0:
+            return
+        if self._same_rows:   # the vehicles are the first rows (the rails' static body follows)
+            n = self.n_bodies
+            self._pose[:, :n, self._col_x] = x
+            self._pose[:, :n, self._col_x + 1] = y
+            self._pose[:, :n, self._col_angle] = heading
+        for b in episodes:
+            if not self._same_rows:
+                rows = self._pose_rows[b]
+                self._pose[b, rows, self._col_x] = x[b]
+                self._pose[b, rows, self._col_x + 1] = y[b]
+                self._pose[b, rows, self._col_angle] = heading[b]
+            pymunk.batch.set_space_bodies(self.spaces[b], self._pose_fields, self._pose_buffers[b])
+            self.spaces[b].step(self.dt)
+
+    def _on_touch(self, b, arbiter, space, data):
+        self.touched[b] = True
 
 
 def _row(name):
@@ -1115,7 +1117,7 @@ class Highway:
         pass
 
     def _sync_space(self):
-        self.batch._sync(0)
+        self.batch.world.sync([0], self.batch.x, self.batch.y, self.batch.heading)
 
     def _observation(self):
         return self.batch._observations(np.array([0]))[0]
