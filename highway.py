@@ -332,11 +332,11 @@ class HighwayBatch:
         self.x = np.zeros((B, n))                          # m along the road
         self.y = np.zeros((B, n))                          # m across it
         self.v = np.zeros((B, n))                          # m/s
-        self.v0 = np.zeros((B, n))                         # desired speeds; the ego's set-speed
+        self.v0 = np.zeros((B, n))                         # IDM desired speeds (see set_speed)
         self.heading = np.zeros((B, n))                    # rad
         self.lane_from = np.zeros((B, n), dtype=np.int64)  # the lane a vehicle is in ...
         self.lane_to = np.zeros((B, n), dtype=np.int64)    # ... and the one it moves to
-        self.progress = np.ones((B, n))                    # of a lane change; 1 = not changing
+        self.lane_change_progress = np.ones((B, n))        # 0 to 1; 1 = not changing lanes
         self._lead = np.zeros((B, n), dtype=np.int64)      # each vehicle's leader (see below)
         self._has_lead = np.zeros((B, n), dtype=bool)
         self.steps = np.zeros(B, dtype=np.int64)           # decision steps since the reset
@@ -358,6 +358,13 @@ class HighwayBatch:
                                  self.dt)
         self.spaces, self.bodies, self.shapes = (self.world.spaces, self.world.bodies,
                                                  self.world.shapes)
+
+    @property
+    def set_speed(self):
+        """(B,) the egos' cruise set-speeds in m/s, which ACCELERATE and DECELERATE change: the
+        ego's column of `v0`, where the other vehicles have their own desired speeds (IDM
+        drives every vehicle towards its v0). A view: writing to it writes to `v0`."""
+        return self.v0[:, 0]
 
     # ------------------------------------------------------------------ reset
     def reset(self, seeds=None, options=None):
@@ -428,7 +435,7 @@ class HighwayBatch:
             v0[1:] = rng.uniform(lo, hi, self.n_vehicles) * KMH
         self.x[b], self.lane_from[b], self.v0[b] = x, lane_from, v0
         self.lane_to[b] = lane_from
-        self.progress[b] = 1.0
+        self.lane_change_progress[b] = 1.0
         self.v[b] = v0
         self.heading[b] = 0.0
         self.y[b] = self._lateral_position(b)
@@ -442,9 +449,9 @@ class HighwayBatch:
         self.done[b] = False
         self._ever_reset[b] = True
         if observe:
-            rows = np.array([b])
-            self._obs[b] = self._observations(rows)[0]
-            return self._obs[b].copy(), self._info(rows, self._zero_terms())
+            episodes = np.array([b])
+            self._obs[b] = self._observations(episodes)[0]
+            return self._obs[b].copy(), self._info(episodes, self._zero_terms())
         return None
 
     def _reset_slots(self, lanes, ego_lane):
@@ -509,8 +516,8 @@ class HighwayBatch:
         collided, passed = self._physics(active)
         reward, terms, terminated, truncated = self._outcome(active, lane_change, violation,
                                                              passed, collided)
-        rows = np.flatnonzero(active)
-        self._obs[rows] = self._observations(rows)
+        episodes = np.flatnonzero(active)
+        self._obs[episodes] = self._observations(episodes)
         return self._obs.copy(), reward, terminated, truncated, self._info(np.arange(self.size),
                                                                           terms)
 
@@ -520,14 +527,15 @@ class HighwayBatch:
         decisions that are lane changes and of those that are violations (towards a road
         edge)."""
         c = self.config
+        set_speed = self.set_speed   # a view: writing to it sets the egos' set-speeds
         faster = active & (actions == ACCELERATE)
         if faster.any():
-            self.v0[faster, 0] = np.minimum(self.v0[faster, 0] + c["speed_step_kmh"] * KMH,
-                                            self.v_max)
+            set_speed[faster] = np.minimum(set_speed[faster] + c["speed_step_kmh"] * KMH,
+                                           self.v_max)
         slower = active & (actions == DECELERATE)
         if slower.any():
-            self.v0[slower, 0] = np.maximum(self.v0[slower, 0] - c["speed_step_kmh"] * KMH,
-                                            self.v_min)
+            set_speed[slower] = np.maximum(set_speed[slower] - c["speed_step_kmh"] * KMH,
+                                           self.v_min)
         commands = active & (actions >= LEFT)   # LEFT or RIGHT
         lane_change = violation = np.zeros(self.size, dtype=bool)
         if commands.any():
@@ -616,11 +624,11 @@ class HighwayBatch:
         # position where it is; the manoeuvre then runs back to the old lane.
         abort = commands & changing & (np.sign(ego_to - ego_from) != direction)
         self.lane_from[abort, 0], self.lane_to[abort, 0] = ego_to[abort], ego_from[abort]
-        self.progress[abort, 0] = 1.0 - self.progress[abort, 0]
+        self.lane_change_progress[abort, 0] = 1.0 - self.lane_change_progress[abort, 0]
         target = ego_from + direction
         start = commands & ~changing & (target >= 0) & (target < self.lanes)
         self.lane_to[start, 0] = target[start]
-        self.progress[start, 0] = 0.0
+        self.lane_change_progress[start, 0] = 0.0
         return changing | start
 
     def _physics_substep(self, running, everyone):
@@ -636,13 +644,15 @@ class HighwayBatch:
         changing = self.lane_to != self.lane_from
         if changing.any():
             duration = self.config["lane_change_seconds"]
-            progress = np.where(changing, np.minimum(self.progress + dt / duration, 1.0), 1.0)
+            progress = np.where(changing,
+                                np.minimum(self.lane_change_progress + dt / duration, 1.0), 1.0)
             done = changing & (progress >= 1.0) & running[:, None]
             self.lane_from = np.where(done, self.lane_to, self.lane_from)
             lateral_speed = ((self.lane_to - self.lane_from) * self.lane_width
                              * 6.0 * progress * (1.0 - progress) / duration)
             heading = np.arctan2(lateral_speed, np.maximum(v, 0.1))
-            self.progress = progress if everyone else np.where(keep, self.progress, progress)
+            self.lane_change_progress = (progress if everyone else
+                                         np.where(keep, self.lane_change_progress, progress))
             self.heading = heading if everyone else np.where(keep, self.heading, heading)
             if done.any():
                 self._find_leaders(np.flatnonzero(done.any(axis=1)))
@@ -653,20 +663,20 @@ class HighwayBatch:
         self.y = y if everyone else np.where(keep, self.y, y)
         self.time = self.time + dt if everyone else np.where(running, self.time + dt, self.time)
 
-    def _lateral_position(self, rows=slice(None)):
-        """Each vehicle's y in episodes `rows` (an index, indices or, by default, all)."""
+    def _lateral_position(self, episodes=slice(None)):
+        """Each vehicle's y in `episodes` (an episode index, indices or, by default, all)."""
         w = self.lane_width
-        y_from = (self.lane_from[rows] + 0.5) * w
-        y_to = (self.lane_to[rows] + 0.5) * w
-        return y_from + (y_to - y_from) * smoothstep(self.progress[rows])
+        y_from = (self.lane_from[episodes] + 0.5) * w
+        y_to = (self.lane_to[episodes] + 0.5) * w
+        return y_from + (y_to - y_from) * smoothstep(self.lane_change_progress[episodes])
 
-    def _occupancy(self, rows=slice(None)):
-        """Bit mask of the lanes each vehicle occupies, in episodes `rows` (default all): its
+    def _occupancy(self, episodes=slice(None)):
+        """Bit mask of the lanes each vehicle occupies, in `episodes` (default all): its
         lane, and during a lane change also the lane it is moving to (bit k set = lane k)."""
-        return (1 << self.lane_from[rows]) | (1 << self.lane_to[rows])
+        return (1 << self.lane_from[episodes]) | (1 << self.lane_to[episodes])
 
-    def _find_leaders(self, rows=None):
-        """Find each vehicle's leader in episodes `rows` (None: all): the nearest vehicle ahead
+    def _find_leaders(self, episodes=None):
+        """Find each vehicle's leader in `episodes` (None: all): the nearest vehicle ahead
         occupying one of its lanes.
 
         O(n²) in numpy, n ≈ 30: cheaper than sorting per lane in Python. Called at the start
@@ -674,27 +684,28 @@ class HighwayBatch:
         leaders cannot change: occupancy only changes then, and IDM keeps every vehicle
         behind its leader in a lane they share.
         """
-        if rows is not None and len(rows) == 0:
+        if episodes is not None and len(episodes) == 0:
             return
-        everyone = rows is None or len(rows) == self.size
-        occ = self._occupancy() if everyone else self._occupancy(rows)
-        x = self.x if everyone else self.x[rows]
+        everyone = episodes is None or len(episodes) == self.size
+        occ = self._occupancy() if everyone else self._occupancy(episodes)
+        x = self.x if everyone else self.x[episodes]
         dx = x[:, None, :] - x[:, :, None]  # dx[b, i, j] = x_j − x_i
         dx[((occ[:, None, :] & occ[:, :, None]) == 0) | (dx <= 0.0)] = np.inf
         lead, has_lead = np.argmin(dx, axis=2), np.isfinite(dx.min(axis=2))
         if everyone:
             self._lead, self._has_lead = lead, has_lead
         else:
-            self._lead[rows], self._has_lead[rows] = lead, has_lead
+            self._lead[episodes], self._has_lead[episodes] = lead, has_lead
 
-    def _leader_gaps(self, rows=None):
-        """Bumper gap to (inf if none) and speed of each vehicle's leader, in episodes `rows`
+    def _leader_gaps(self, episodes=None):
+        """Bumper gap to (inf if none) and speed of each vehicle's leader, in `episodes`
         (None: all)."""
-        if rows is None:
+        if episodes is None:
             x, v, lead, has_lead, b = self.x, self.v, self._lead, self._has_lead, self._episodes
         else:
-            x, v, lead, has_lead = self.x[rows], self.v[rows], self._lead[rows], self._has_lead[rows]
-            b = np.arange(len(rows))
+            x, v = self.x[episodes], self.v[episodes]
+            lead, has_lead = self._lead[episodes], self._has_lead[episodes]
+            b = np.arange(len(episodes))
         b = b[:, None]
         gap = np.where(has_lead, x[b, lead] - x - CAR_LENGTH, np.inf)
         return gap, v[b, lead]
@@ -711,18 +722,18 @@ class HighwayBatch:
         """
         idle = self.lane_to == self.lane_from
         idle[:, 0] = False  # the ego is the supervisor's
-        rows = np.flatnonzero(due & idle.any(axis=1))
-        if len(rows) == 0:
+        episodes = np.flatnonzero(due & idle.any(axis=1))
+        if len(episodes) == 0:
             return
         n = self.n_vehicles + 1
-        idle = idle[rows]
-        x, v, v0 = self.x[rows], self.v[rows], self.v0[rows]
-        lane_from, lane_to = self.lane_from[rows], self.lane_to[rows]
-        acc_now = idm_acceleration(v, v0, *self._leader_gaps(rows))
+        idle = idle[episodes]
+        x, v, v0 = self.x[episodes], self.v[episodes], self.v0[episodes]
+        lane_from, lane_to = self.lane_from[episodes], self.lane_to[episodes]
+        acc_now = idm_acceleration(v, v0, *self._leader_gaps(episodes))
         target = np.concatenate([lane_from - 1, lane_from + 1], axis=1)
         me = np.concatenate([self._index, self._index])
         ok = np.tile(idle, 2) & (target >= 0) & (target < self.lanes)
-        occ = self._occupancy(rows)
+        occ = self._occupancy(episodes)
         in_target = ((occ[:, None, :] >> np.maximum(target, 0)[:, :, None]) & 1) == 1
         dx = x[:, None, :] - x[:, me][:, :, None]  # dx[b, r, j] = x_j − x_(vehicle of row r)
         ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
@@ -730,7 +741,7 @@ class HighwayBatch:
         lead = np.argmin(ahead, axis=2)
         follower = np.argmin(behind, axis=2)
         v_me, v0_me = v[:, me], v0[:, me]
-        b, r = np.arange(len(rows))[:, None], np.arange(2 * n)
+        b, r = np.arange(len(episodes))[:, None], np.arange(2 * n)
         # IDM's acceleration in the side lane, behind that lane's leader; and the new
         # follower's, behind the vehicle that moved in front of it.
         acc_new = idm_acceleration(v_me, v0_me, ahead[b, r, lead] - CAR_LENGTH, v[b, lead])
@@ -747,9 +758,10 @@ class HighwayBatch:
         gain = np.where(ok & safe, incentive, -np.inf).reshape(-1, 2, n)
         side = np.argmax(gain, axis=1)  # 0 right, 1 left; ties go right (keep-right habit)
         start = gain[b, side, self._index] > MOBIL_GAIN
-        self.lane_to[rows] = np.where(start, lane_from + 2 * side - 1, lane_to)
-        self.progress[rows] = np.where(start, 0.0, self.progress[rows])
-        self._find_leaders(rows[start.any(axis=1)])
+        self.lane_to[episodes] = np.where(start, lane_from + 2 * side - 1, lane_to)
+        self.lane_change_progress[episodes] = np.where(start, 0.0,
+                                                       self.lane_change_progress[episodes])
+        self._find_leaders(episodes[start.any(axis=1)])
 
     def _recycle_traffic(self, active):
         """Move vehicles that left the traffic window to its other end, where there is room."""
@@ -771,7 +783,7 @@ class HighwayBatch:
                     if np.all(np.abs(x[in_lane] - x_new) >= RESPAWN_GAP):
                         x[i] = x_new
                         lane_from[i] = lane_to[i] = lane
-                        self.progress[b, i] = 1.0
+                        self.lane_change_progress[b, i] = 1.0
                         self.v0[b, i] = rng.uniform(lo, hi) * KMH
                         self.v[b, i] = self.v0[b, i]
                         break
@@ -779,21 +791,21 @@ class HighwayBatch:
             self.y[b] = self._lateral_position(b)
 
     # ------------------------------------------------------------------ the observation
-    def _ego_lanes(self, rows=slice(None)):
-        """The lane that holds each ego's centre, in episodes `rows` (default all)."""
-        lanes = (self.y[rows, 0] // self.lane_width).astype(np.int64)
+    def _ego_lanes(self, episodes=slice(None)):
+        """The lane that holds each ego's centre, in `episodes` (default all)."""
+        lanes = (self.y[episodes, 0] // self.lane_width).astype(np.int64)
         return np.minimum(np.maximum(lanes, 0), self.lanes - 1)
 
-    def _observations(self, rows):
-        """The observations (len(rows), n_obs) float32 of episodes `rows` (see the module
+    def _observations(self, episodes):
+        """The observations (len(episodes), n_obs) float32 of `episodes` (see the module
         docstring): a LIDAR scan in each episode's own space, then the six extras."""
-        obs = np.empty((len(rows),) + self.observation_space.shape, dtype=np.float32)
+        obs = np.empty((len(episodes),) + self.observation_space.shape, dtype=np.float32)
         r = self.lidar.max_range
-        ranges = self.lidar.scan_many([self.spaces[b] for b in rows],
-                                      np.stack([self.x[rows, 0], self.y[rows, 0]], axis=1),
-                                      self.heading[rows, 0], exclude=CAT_EGO)
+        ranges = self.lidar.scan_many([self.spaces[b] for b in episodes],
+                                      np.stack([self.x[episodes, 0], self.y[episodes, 0]], axis=1),
+                                      self.heading[episodes, 0], exclude=CAT_EGO)
         obs[:, :-6] = ranges / r
-        which = slice(None) if len(rows) == self.size else rows   # all: no copies
+        which = slice(None) if len(episodes) == self.size else episodes   # all: no copies
         x, v = self.x[which], self.v[which]
         lane = self._ego_lanes(which)            # the lane that holds the ego's centre
         occ = self._occupancy(which)[:, 1:]
@@ -803,9 +815,9 @@ class HighwayBatch:
         if self.n_vehicles:
             j = np.argmin(ahead, axis=1)
             gap = ahead.min(axis=1) - CAR_LENGTH
-            v_ahead = v[np.arange(len(rows)), 1 + j]
+            v_ahead = v[np.arange(len(episodes)), 1 + j]
         else:
-            gap, v_ahead = np.full(len(rows), np.inf), np.zeros(len(rows))
+            gap, v_ahead = np.full(len(episodes), np.inf), np.zeros(len(episodes))
         seen = gap < r
         # Side warnings: no lane there, or a vehicle in that lane inside the zone a lane
         # change of about two seconds needs: a car length plus 3 m either side of the ego,
@@ -837,14 +849,15 @@ class HighwayBatch:
     def _zero_terms(self):
         return {key: np.zeros(self.size) for key in REWARD_TERMS}
 
-    def _info(self, rows, terms):
-        """The info of episodes `rows`: a dict of arrays, the reward terms, the counters since
+    def _info(self, episodes, terms):
+        """The info of `episodes`: a dict of arrays, the reward terms, the counters since
         the reset, speed and set-speed (km/h), lane, distance (m) and time (s)."""
-        info = {key: value[rows] for key, value in terms.items()}
-        info.update({key: value[rows].copy() for key, value in self.counters.items()})
-        info.update(speed=self.v[rows, 0] / KMH, set_speed=self.v0[rows, 0] / KMH,
-                    lane=self._ego_lanes(rows), distance=self.x[rows, 0] - self.start_x[rows],
-                    time=self.time[rows].copy())
+        info = {key: value[episodes] for key, value in terms.items()}
+        info.update({key: value[episodes].copy() for key, value in self.counters.items()})
+        info.update(speed=self.v[episodes, 0] / KMH, set_speed=self.set_speed[episodes] / KMH,
+                    lane=self._ego_lanes(episodes),
+                    distance=self.x[episodes, 0] - self.start_x[episodes],
+                    time=self.time[episodes].copy())
         return info
 
     def info_of(self, b, info):
@@ -946,7 +959,7 @@ class HighwayBatch:
         lines = [rail] + ["|" + "".join(r) + "|" for r in rows] + [rail]
         c = {key: value[b] for key, value in self.counters.items()}
         lines.append(f"t {self.time[b]:5.1f} s  speed {self.v[b, 0] / KMH:5.1f} km/h "
-                     f"(set {self.v0[b, 0] / KMH:5.1f})  lane {self._ego_lanes()[b]}  "
+                     f"(set {self.set_speed[b] / KMH:5.1f})  lane {self._ego_lanes()[b]}  "
                      f"lane changes {c['lane_changes']}  overtakes {c['overtakes']}  "
                      f"violations {c['violations']}" + ("  COLLISION" if c["collision"] else ""))
         return "\n".join(lines)
@@ -1072,7 +1085,7 @@ class Highway:
 
     metadata = HighwayBatch.metadata
     x, y, v, v0 = _row("x"), _row("y"), _row("v"), _row("v0")
-    heading, progress = _row("heading"), _row("progress")
+    heading, lane_change_progress = _row("heading"), _row("lane_change_progress")
     lane_from, lane_to = _row("lane_from"), _row("lane_to")
 
     def __init__(self, render_mode=None, **config):
