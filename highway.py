@@ -558,18 +558,16 @@ class HighwayBatch:
         pymunk's collision detection. An episode whose ego touches another vehicle stops
         moving at that substep. Returns the (B,) mask of the episodes that collided and the
         number of vehicles each ego passed."""
-        everyone = active.all()     # every episode moves: no masks needed (a fast path)
         ahead_before = self.x[:, 1:] > self.x[:, :1]
         running = active.copy()     # not yet touched another vehicle in this decision step
         for substep in range(self.substeps):
-            self._physics_substep(running, everyone)
+            self._physics_substep(running)
             # pymunk needs the poses where a collision may begin and, after the last substep,
             # for the LIDAR (see `_sync_needed`).
             synced = np.flatnonzero(running & self._sync_needed(substep == self.substeps - 1))
             self.world.sync(synced, self.x, self.y, self.heading)
             if self.world.touched.any():     # pymunk saw an ego touch another vehicle
                 running &= ~self.world.touched
-                everyone = False
                 if not running.any():
                     break
         collided = active & self.world.touched
@@ -631,16 +629,16 @@ class HighwayBatch:
         self.lane_change_progress[start, 0] = 0.0
         return changing | start
 
-    def _physics_substep(self, running, everyone):
-        """IDM for every vehicle, then the lateral manoeuvres, then the poses, in the episodes
-        that are `running` (`everyone`: all are); the others are left as they are."""
+    def _physics_substep(self, running):
+        """One physics substep in the episodes that are `running`: IDM for every vehicle, then
+        the lane changes' lateral manoeuvres, then the poses. The other episodes are kept as
+        they are."""
         dt = self.dt
+        keep = ~running[:, None]    # (B, 1): the episodes whose vehicles stay where they are
         acc = idm_acceleration(self.v, self.v0, *self._leader_gaps())
         v = np.maximum(self.v + acc * dt, 0.0)
-        x = self.x + v * dt
-        keep = None if everyone else ~running[:, None]
-        self.v = v if everyone else np.where(keep, self.v, v)
-        self.x = x if everyone else np.where(keep, self.x, x)
+        self.v = np.where(keep, self.v, v)
+        self.x = np.where(keep, self.x, self.x + v * dt)
         changing = self.lane_to != self.lane_from
         if changing.any():
             duration = self.config["lane_change_seconds"]
@@ -651,17 +649,15 @@ class HighwayBatch:
             lateral_speed = ((self.lane_to - self.lane_from) * self.lane_width
                              * 6.0 * progress * (1.0 - progress) / duration)
             heading = np.arctan2(lateral_speed, np.maximum(v, 0.1))
-            self.lane_change_progress = (progress if everyone else
-                                         np.where(keep, self.lane_change_progress, progress))
-            self.heading = heading if everyone else np.where(keep, self.heading, heading)
+            self.lane_change_progress = np.where(keep, self.lane_change_progress, progress)
+            self.heading = np.where(keep, self.heading, heading)
             if done.any():
                 self._find_leaders(np.flatnonzero(done.any(axis=1)))
         elif self.heading.any():
             # No lane change anywhere: every progress is 1 and every heading 0.
-            self.heading = np.zeros_like(self.x) if everyone else np.where(keep, self.heading, 0.0)
-        y = self._lateral_position()
-        self.y = y if everyone else np.where(keep, self.y, y)
-        self.time = self.time + dt if everyone else np.where(running, self.time + dt, self.time)
+            self.heading = np.where(keep, self.heading, 0.0)
+        self.y = np.where(keep, self.y, self._lateral_position())
+        self.time = np.where(running, self.time + dt, self.time)
 
     def _lateral_position(self, episodes=slice(None)):
         """Each vehicle's y in `episodes` (an episode index, indices or, by default, all)."""
