@@ -58,13 +58,15 @@ Reward (for evaluation only; imitation never sees it), per decision step::
 
 ``info`` holds those terms (``reward_longitudinal``, ``reward_lane_change``,
 ``reward_overtake``, ``reward_violation``, ``reward_collision``) and running counters since
-the reset: ``lane_changes``, ``lane_change_decisions``, ``overtakes``, ``violations``,
+the reset: ``lane_changes``, ``lane_change_decisions`` (LEFT / RIGHT decisions that were not
+violations), ``overtakes``, ``violations``,
 ``collision`` (bool), ``distance`` (m), ``speed`` (km/h), ``set_speed`` (km/h), ``lane``, ``time``.
 
 Traffic keeps a constant density around the ego: a vehicle more than ``traffic_behind`` metres
 behind the ego is moved ahead to the far end of the window, one more than ``traffic_ahead``
-ahead is moved behind, each only into a lane where it overlaps no one. Both ends lie beyond the
-LIDAR's range, so nobody pops up in view, and slowing down does not empty the road.
+ahead is moved behind (up to RESPAWN_SPREAD = 40 m inside the window's other end), each only
+into a lane where it overlaps no one. Both landing zones lie beyond the LIDAR's range (the
+config is checked for it), so nobody pops up in view, and slowing down does not empty the road.
 
 Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep, the numpy state
 with a leading episode axis and each episode in its own pymunk space, and `Highway` is a batch
@@ -127,6 +129,7 @@ MOBIL_SAFE_BRAKE = 2.0   # m/s², the new follower may not have to brake harder 
 SPAWN_SPACING = 20.0     # m between reset slots (each jittered by at most ±SPAWN_JITTER)
 SPAWN_JITTER = 5.0
 RESPAWN_GAP = 25.0       # m free on both sides of a recycled vehicle in its new lane
+RESPAWN_SPREAD = 40.0    # m, a recycled vehicle lands up to this far inside the window's end
 
 # Two 5 m × 2 m boxes can touch only if their centres are closer than their two half-diagonals,
 # 2 × 2.69 m; below this distance from the ego, a substep's poses go to pymunk (see _sync_needed).
@@ -555,9 +558,9 @@ class HighwayBatch:
 
     def _physics(self, active):
         """Phase 3, ``physics_hz / decision_hz`` substeps of IDM and the lane changes, with
-        pymunk's collision detection. An episode whose ego touches another vehicle stops
-        moving at that substep. Returns the (B,) mask of the episodes that collided and the
-        number of vehicles each ego passed."""
+        pymunk's collision detection. An episode whose ego touches another vehicle in a
+        substep moves no further after it. Returns the (B,) mask of the episodes that collided
+        and the number of vehicles each ego passed."""
         ahead_before = self.x[:, 1:] > self.x[:, :1]
         running = active.copy()     # not yet touched another vehicle in this decision step
         for substep in range(self.substeps):
@@ -634,29 +637,29 @@ class HighwayBatch:
         the lane changes' lateral manoeuvres, then the poses. The other episodes are kept as
         they are."""
         dt = self.dt
-        keep = ~running[:, None]    # (B, 1): the episodes whose vehicles stay where they are
+        frozen = ~running[:, None]   # (B, 1): the episodes whose vehicles stay where they are
         acc = idm_acceleration(self.v, self.v0, *self._leader_gaps())
         v = np.maximum(self.v + acc * dt, 0.0)
-        self.v = np.where(keep, self.v, v)
-        self.x = np.where(keep, self.x, self.x + v * dt)
+        self.v = np.where(frozen, self.v, v)
+        self.x = np.where(frozen, self.x, self.x + v * dt)
         changing = self.lane_to != self.lane_from
         if changing.any():
             duration = self.config["lane_change_seconds"]
             progress = np.where(changing,
                                 np.minimum(self.lane_change_progress + dt / duration, 1.0), 1.0)
-            done = changing & (progress >= 1.0) & running[:, None]
-            self.lane_from = np.where(done, self.lane_to, self.lane_from)
+            arrived = changing & (progress >= 1.0) & running[:, None]   # manoeuvres completed
+            self.lane_from = np.where(arrived, self.lane_to, self.lane_from)
             lateral_speed = ((self.lane_to - self.lane_from) * self.lane_width
                              * 6.0 * progress * (1.0 - progress) / duration)
             heading = np.arctan2(lateral_speed, np.maximum(v, 0.1))
-            self.lane_change_progress = np.where(keep, self.lane_change_progress, progress)
-            self.heading = np.where(keep, self.heading, heading)
-            if done.any():
-                self._find_leaders(np.flatnonzero(done.any(axis=1)))
+            self.lane_change_progress = np.where(frozen, self.lane_change_progress, progress)
+            self.heading = np.where(frozen, self.heading, heading)
+            if arrived.any():
+                self._find_leaders(np.flatnonzero(arrived.any(axis=1)))
         elif self.heading.any():
             # No lane change anywhere: every progress is 1 and every heading 0.
-            self.heading = np.where(keep, self.heading, 0.0)
-        self.y = np.where(keep, self.y, self._lateral_position())
+            self.heading = np.where(frozen, self.heading, 0.0)
+        self.y = np.where(frozen, self.y, self._lateral_position())
         self.time = np.where(running, self.time + dt, self.time)
 
     def _lateral_position(self, episodes=slice(None)):
@@ -770,9 +773,9 @@ class HighwayBatch:
             x, lane_from, lane_to = self.x[b], self.lane_from[b], self.lane_to[b]
             for i in np.flatnonzero(far[b]) + 1:
                 if x[i] < x[0]:
-                    x_new = x[0] + c["traffic_ahead"] - rng.uniform(0.0, 40.0)
+                    x_new = x[0] + c["traffic_ahead"] - rng.uniform(0.0, RESPAWN_SPREAD)
                 else:
-                    x_new = x[0] - c["traffic_behind"] + rng.uniform(0.0, 40.0)
+                    x_new = x[0] - c["traffic_behind"] + rng.uniform(0.0, RESPAWN_SPREAD)
                 for lane in rng.permutation(self.lanes):
                     in_lane = (lane_from == lane) | (lane_to == lane)
                     in_lane[i] = False
@@ -900,9 +903,10 @@ class HighwayBatch:
         if not (len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1] and math.isfinite(lo_hi[1])):
             raise ValueError(f"traffic_kmh must be (low, high) with 0 < low <= high, got {lo_hi!r}")
         for key in ("traffic_behind", "traffic_ahead"):
-            if c[key] <= c["lidar_range"]:
+            if c[key] <= c["lidar_range"] + RESPAWN_SPREAD:
                 raise ValueError(f"{key} ({c[key]} m) must exceed lidar_range "
-                                 f"({c['lidar_range']} m) so recycled traffic appears out of view")
+                                 f"({c['lidar_range']} m) + {RESPAWN_SPREAD:g} m, so recycled "
+                                 "traffic appears out of view")
         capacity = len(self._reset_slots(c["lanes"], 0))
         if c["vehicles"] > capacity:
             raise ValueError(

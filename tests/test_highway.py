@@ -366,6 +366,9 @@ def test_step_before_reset():
     (dict(physics_hz=10, decision_hz=3), "multiple"), (dict(episode_seconds=0), "episode"),
     (dict(speed_min_kmh=130.0), "speed_min"), (dict(traffic_kmh=(90.0, 80.0)), "traffic_kmh"),
     (dict(lidar_range=200.0), "exceed"), (dict(colour="red"), "unknown"),
+    # A recycled vehicle lands up to 40 m inside the window: 110 m ahead would land in view.
+    (dict(traffic_ahead=110.0),
+     r"traffic_ahead \(110.0 m\) must exceed lidar_range \(80.0 m\) \+ 40 m"),
 ])
 def test_impossible_configs_are_rejected(config, match):
     with pytest.raises(ValueError, match=match):
