@@ -77,7 +77,7 @@ Where each part is: a decision step is `HighwayBatch.step`, in five phases, each
 
     1. the supervisor's decision   _supervisor_decision (the set-speed, and lane changes:
                                    _command_lane_changes)
-    2. the other drivers           _traffic_decisions (MOBIL: _traffic_lane_changes)
+    2. the other drivers           _traffic_decisions (MOBIL: _traffic_lane_changes, _mobil_gain)
     3. the physics substeps        _physics (IDM: idm_acceleration; the lane-change manoeuvre:
                                    _physics_substep; collisions: pymunk, see PymunkWorld)
     4. the outcome                 _outcome (the reward: _reward_terms)
@@ -714,53 +714,57 @@ class HighwayBatch:
         episodes where it is `due`.
 
         A vehicle moves to the side lane that gives the largest gain in its own IDM
-        acceleration, if that gain exceeds MOBIL_GAIN and neither it nor its new follower
-        would have to brake harder than MOBIL_SAFE_BRAKE (which also rules out any overlap
-        with a vehicle in that lane). Both sides are evaluated at once: row r < n of the
-        matrices below is vehicle r looking right, row n + r the same vehicle looking left.
+        acceleration (`_mobil_gain`, once for each side), if that gain exceeds MOBIL_GAIN.
         """
         idle = self.lane_to == self.lane_from
         idle[:, 0] = False  # the ego is the supervisor's
         episodes = np.flatnonzero(due & idle.any(axis=1))
         if len(episodes) == 0:
             return
-        n = self.n_vehicles + 1
         idle = idle[episodes]
-        x, v, v0 = self.x[episodes], self.v[episodes], self.v0[episodes]
-        lane_from, lane_to = self.lane_from[episodes], self.lane_to[episodes]
-        acc_now = idm_acceleration(v, v0, *self._leader_gaps(episodes))
-        target = np.concatenate([lane_from - 1, lane_from + 1], axis=1)
-        me = np.concatenate([self._index, self._index])
-        ok = np.tile(idle, 2) & (target >= 0) & (target < self.lanes)
-        occ = self._occupancy(episodes)
-        in_target = ((occ[:, None, :] >> np.maximum(target, 0)[:, :, None]) & 1) == 1
-        dx = x[:, None, :] - x[:, me][:, :, None]  # dx[b, r, j] = x_j − x_(vehicle of row r)
-        ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
-        behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
-        lead = np.argmin(ahead, axis=2)
-        follower = np.argmin(behind, axis=2)
-        v_me, v0_me = v[:, me], v0[:, me]
-        b, r = np.arange(len(episodes))[:, None], np.arange(2 * n)
-        # IDM's acceleration in the side lane, behind that lane's leader; and the new
-        # follower's, behind the vehicle that moved in front of it.
-        acc_new = idm_acceleration(v_me, v0_me, ahead[b, r, lead] - CAR_LENGTH, v[b, lead])
-        behind_gap = behind[b, r, follower]
-        acc_follower = idm_acceleration(v[b, follower], v0[b, follower],
-                                        behind_gap - CAR_LENGTH, v_me)
-        # MOBIL's safety criterion: neither the vehicle nor its new follower (if any) would
-        # brake harder than MOBIL_SAFE_BRAKE.
-        safe = (acc_new >= -MOBIL_SAFE_BRAKE) & (
-            np.isinf(behind_gap) | (acc_follower >= -MOBIL_SAFE_BRAKE))
-        # MOBIL's incentive criterion (politeness 0): the vehicle's own gain in acceleration,
-        # which must exceed MOBIL_GAIN; the better side of the two wins.
-        incentive = acc_new - np.tile(acc_now, 2)
-        gain = np.where(ok & safe, incentive, -np.inf).reshape(-1, 2, n)
+        acc_now = idm_acceleration(self.v[episodes], self.v0[episodes],
+                                   *self._leader_gaps(episodes))
+        gain = np.stack([self._mobil_gain(episodes, idle, acc_now, direction)
+                         for direction in (-1, +1)], axis=1)   # (B', 2, n): right, left
         side = np.argmax(gain, axis=1)  # 0 right, 1 left; ties go right (keep-right habit)
+        b = np.arange(len(episodes))[:, None]
         start = gain[b, side, self._index] > MOBIL_GAIN
+        lane_from, lane_to = self.lane_from[episodes], self.lane_to[episodes]
         self.lane_to[episodes] = np.where(start, lane_from + 2 * side - 1, lane_to)
         self.lane_change_progress[episodes] = np.where(start, 0.0,
                                                        self.lane_change_progress[episodes])
         self._find_leaders(episodes[start.any(axis=1)])
+
+    def _mobil_gain(self, episodes, idle, acc_now, direction):
+        """(len(episodes), n): what each vehicle of `episodes` gains in its own acceleration by
+        moving one lane in `direction` (-1 right, +1 left) now, by MOBIL's two criteria; -inf
+        where the move is not allowed (no lane there, the vehicle not `idle`) or not safe.
+        `acc_now` is its IDM acceleration in its own lane."""
+        x, v, v0 = self.x[episodes], self.v[episodes], self.v0[episodes]
+        target = self.lane_from[episodes] + direction
+        allowed = idle & (target >= 0) & (target < self.lanes)
+        occ = self._occupancy(episodes)
+        # in_target[b, i, j]: vehicle j occupies the lane vehicle i would move to.
+        in_target = ((occ[:, None, :] >> np.maximum(target, 0)[:, :, None]) & 1) == 1
+        dx = x[:, None, :] - x[:, :, None]   # dx[b, i, j] = x_j − x_i
+        ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
+        behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
+        lead = np.argmin(ahead, axis=2)          # the new leader in the target lane ...
+        follower = np.argmin(behind, axis=2)     # ... and the new follower
+        b, i = np.arange(len(episodes))[:, None], self._index
+        # IDM's acceleration in the target lane, behind the new leader; and the new
+        # follower's, behind the vehicle that moved in front of it.
+        acc_new = idm_acceleration(v, v0, ahead[b, i, lead] - CAR_LENGTH, v[b, lead])
+        behind_gap = behind[b, i, follower]
+        acc_follower = idm_acceleration(v[b, follower], v0[b, follower],
+                                        behind_gap - CAR_LENGTH, v)
+        # MOBIL's safety criterion: neither the vehicle nor its new follower (if any) would
+        # brake harder than MOBIL_SAFE_BRAKE (which also rules out any overlap in that lane).
+        safe = (acc_new >= -MOBIL_SAFE_BRAKE) & (
+            np.isinf(behind_gap) | (acc_follower >= -MOBIL_SAFE_BRAKE))
+        # MOBIL's incentive criterion (politeness 0): the vehicle's own gain in acceleration.
+        incentive = acc_new - acc_now
+        return np.where(allowed & safe, incentive, -np.inf)
 
     def _recycle_traffic(self, active):
         """Move vehicles that left the traffic window to its other end, where there is room."""
