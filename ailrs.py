@@ -487,7 +487,9 @@ import glob            # noqa: E402
 import hashlib         # noqa: E402
 import json            # noqa: E402
 import multiprocessing  # noqa: E402
+import multiprocessing.connection  # noqa: E402
 import os              # noqa: E402
+import pickle          # noqa: E402
 import signal          # noqa: E402
 import tempfile        # noqa: E402
 import threading       # noqa: E402
@@ -763,8 +765,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
                                                           iters)
         if workers > 1 and t < iters:
             with _stop_signals_deferred():
-                pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
-        collect = functools.partial(_collect, env_instance, pool, workers, hp.max_steps, {})
+                pool = Workers(env, workers)
+        collect = functools.partial(_collect, env_instance, pool, hp.max_steps, {})
         record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
         theta, stat, disc = algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc,
                                         rng, hp, iters=iters, after_iteration=record,
@@ -772,8 +774,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     finally:
         if pool is not None:
             with _stop_signals_deferred():
-                pool.terminate()
-                pool.join()
+                pool.stop()
         if made_here and hasattr(env_instance, "close"):
             env_instance.close()
 
@@ -891,13 +892,9 @@ class _IterationRecorder:
         self.started = time.perf_counter()
 
 
-# The rollouts of an iteration, in this process or in worker processes. Each worker owns one
-# environment, made (or unpickled) once in `_init_worker`, and the batches it makes of it; this
-# global is assigned only inside worker processes, never in the parent and never at import.
-_worker = None
+# The rollouts of an iteration: in this process, or in worker processes (`Workers`).
 
-
-def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
+def _collect(env, workers, max_steps, batches, thetas, mu, sigma, seeds):
     """`collect` for `algorithm_1`: one Rollout per (theta, env seed), in order.
 
     An env that can step many episodes at once (it has ``batch_of(size)``, as the highway
@@ -906,58 +903,160 @@ def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
     `batches` keeps the batches made so far, by size, for the next iteration.
     """
     tasks = [(theta, mu, sigma, seed, max_steps) for theta, seed in zip(thetas, seeds)]
-    if pool is None:
+    if workers is None:
         return _run_tasks(env, batches, tasks)
-    rollouts = [None] * len(tasks)   # worker i runs tasks i, i + workers, i + 2 workers, ...
-    # PLUMBING: a Ctrl-C or SIGTERM waits for the workers to finish this iteration's rollouts,
-    # then is raised here (see `_stop_signals_deferred`); `train` then stops the pool.
-    with _stop_signals_deferred() as noted:
-        shares = pool.map_async(_run_tasks_in_worker, [tasks[i::workers] for i in range(workers)])
-        while not (shares.ready() or noted):
-            shares.wait(0.05)
-        shares.wait(STOP_GRACE_SECONDS)   # after a signal, at most this long (a worker is stuck)
-    shares = shares.get()
-    for i, share in enumerate(shares):
-        rollouts[i::workers] = share
+    count = len(workers.processes)
+    rollouts = [None] * len(tasks)   # worker i runs tasks i, i + count, i + 2 count, ...
+    for i, share in enumerate(workers.run([tasks[i::count] for i in range(count)])):
+        rollouts[i::count] = share
     return rollouts
 
 
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-STOP_GRACE_SECONDS = 10.0   # how long a Ctrl-C or SIGTERM waits for the workers' rollouts
+class WorkerDied(RuntimeError):
+    """A worker process ended (killed, out of memory, ...) before it sent back its rollouts."""
+
+
+class Workers:
+    """PLUMBING: `count` worker processes for the rollouts, each with its own environment and a
+    pipe of its own to this process. `run` hands worker i the i-th share of an iteration's
+    tasks and returns their rollouts; `stop` ends every worker, always within a few seconds.
+
+    Why not multiprocessing.Pool or concurrent.futures.ProcessPoolExecutor: their workers share
+    one task queue and one result queue, each guarded by a lock between processes. A worker
+    killed while it holds one (the out-of-memory killer, a stray `kill`, a SIGTERM to the whole
+    process group) leaves it held: Pool then waits for its lost task forever, re-forks the dead
+    worker from a thread (while the main thread may be inside a multi-threaded BLAS call), and
+    can hang in terminate(); ProcessPoolExecutor stops its workers with SIGTERM, which workers
+    that leave stopping to the parent ignore. Here nothing is shared between workers: a worker
+    that dies is seen at once by its process sentinel and ends the iteration with WorkerDied;
+    none is ever replaced; stopping is closing the pipes, then SIGKILL for any worker still
+    there after STOP_JOIN_SECONDS.
+
+    A worker ignores Ctrl-C, SIGTERM and SIGHUP: a signal to the whole process group (what
+    Ctrl-C in a terminal, `timeout`, `kill -- -PGID`, systemd or Slurm send) is for the parent,
+    which finishes or abandons the iteration (see `_stop_signals_deferred`) and then stops its
+    workers. A worker whose parent is gone ends quietly. Each worker runs BLAS on one thread
+    (`_one_blas_thread`): the processes already share the cores.
+    """
+
+    def __init__(self, env, count):
+        self.processes, self.pipes = [], []
+        try:
+            for _ in range(count):
+                ours, theirs = multiprocessing.Pipe()
+                process = multiprocessing.Process(
+                    target=_worker_main, daemon=True,
+                    args=(env, theirs, self.pipes + [ours], os.getpid()))
+                process.start()
+                theirs.close()
+                self.processes.append(process)
+                self.pipes.append(ours)
+        except BaseException:
+            self.stop()
+            raise
+
+    def run(self, shares):
+        """Worker i's rollouts of shares[i], for every i. A Ctrl-C or SIGTERM meanwhile waits for
+        them, at most STOP_GRACE_SECONDS, then is raised (see `_stop_signals_deferred`)."""
+        with _stop_signals_deferred() as noted:
+            for i, share in enumerate(shares):
+                self._send(i, share)
+            replies, deadline = {}, None
+            while len(replies) < len(shares):
+                if noted and deadline is None:
+                    deadline = time.monotonic() + STOP_GRACE_SECONDS
+                if deadline is not None and time.monotonic() > deadline:
+                    return []            # the noted signal is raised as the block ends
+                waiting = [i for i in range(len(shares)) if i not in replies]
+                ready = multiprocessing.connection.wait(
+                    [self.pipes[i] for i in waiting]
+                    + [self.processes[i].sentinel for i in waiting], timeout=0.05)
+                for i in waiting:
+                    if self.pipes[i] in ready or self.processes[i].sentinel in ready:
+                        replies[i] = self._receive(i)
+        results = []
+        for i in range(len(shares)):
+            kind, value = replies[i]
+            if kind == "error":
+                raise value
+            results.append(value)
+        return results
+
+    def _send(self, i, share):
+        try:
+            self.pipes[i].send(share)
+        except OSError:             # BrokenPipeError: the worker is gone
+            self._died(i)
+
+    def _receive(self, i):
+        try:
+            if self.pipes[i].poll():
+                return self.pipes[i].recv()
+        except (EOFError, OSError):
+            pass
+        self._died(i)
+
+    def _died(self, i):
+        process = self.processes[i]
+        process.join(1.0)
+        code = process.exitcode
+        how = ("is still running but closed its pipe" if code is None else
+               f"was killed by signal {-code} ({signal.Signals(-code).name})" if code < 0 else
+               f"exited with code {code}")
+        raise WorkerDied(f"worker {i + 1} of {len(self.processes)} (pid {process.pid}) {how} "
+                         "before it sent back its rollouts")
+
+    def stop(self):
+        """End every worker: close the pipes (an idle worker ends at once), then SIGKILL any
+        still there after STOP_JOIN_SECONDS (one stuck in a rollout, say)."""
+        for pipe in self.pipes:
+            pipe.close()
+        deadline = time.monotonic() + STOP_JOIN_SECONDS
+        for process in self.processes:
+            process.join(max(0.0, deadline - time.monotonic()))
+        for process in self.processes:
+            if process.is_alive():
+                process.kill()
+            process.join(STOP_JOIN_SECONDS)
+
+
+_STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                      if hasattr(signal, name))
+STOP_GRACE_SECONDS = 2.0    # how long a Ctrl-C or SIGTERM waits for the workers' rollouts
+STOP_JOIN_SECONDS = 1.0     # how long stopping waits for a worker to end before SIGKILL
 
 
 @contextlib.contextmanager
 def _stop_signals_deferred():
-    """Defer Ctrl-C (SIGINT) and SIGTERM for the block: they are noted, not raised, and the
-    first one is delivered to its own handler as the block ends (KeyboardInterrupt, or
+    """Defer Ctrl-C (SIGINT), SIGTERM and SIGHUP for the block: they are noted, not raised,
+    and the first one is delivered to its own handler as the block ends (KeyboardInterrupt, or
     `highway.Terminated`). Yields the list of the signals noted so far.
 
-    Why: Python raises KeyboardInterrupt wherever the main thread happens to be. Raised while the
-    workers are sending back their rollouts, it has pool.terminate() kill a worker that may hold
-    the lock of the pool's result queue, and terminate() then waits for that lock forever
-    (CPython's Pool does so: CI hung once so). Deferred until the rollouts are in, the signal
-    stops an idle pool, which ends cleanly. (Blocking the signals with pthread_sigmask is not
-    enough: the kernel then hands them to another thread, numpy's BLAS threads for one, and
-    Python still runs the handler in the main thread.) A process forked meanwhile (a worker)
-    ignores Ctrl-C and dies of SIGTERM, as `_init_worker` then arranges for good.
-    `python tests/bench.py --signals` measures both ways. Only the main thread receives
-    signals and may set handlers: elsewhere, and where a handler was not set from Python, the
-    block runs as it is.
+    Why: Python raises KeyboardInterrupt wherever the main thread happens to be. Deferred, the
+    signal finds the workers idle and their pipes empty (`Workers.run` waits for the
+    iteration's rollouts, at most STOP_GRACE_SECONDS), so what the run keeps is always a whole
+    iteration's, and stopping the workers never races their replies. (With multiprocessing.Pool
+    the race hung terminate() on a lock a killed worker held: CI hung once so. Blocking the
+    signals with pthread_sigmask is not enough: the kernel then hands them to another thread,
+    numpy's BLAS threads for one, and Python still runs the handler in the main thread.) A
+    process forked meanwhile (a worker) ignores them, as `_worker_main` then arranges for good.
+    `python tests/bench.py --signals` measures the stops. Only the main thread receives
+    signals and may set handlers: elsewhere, and for a signal whose handler was not set from
+    Python or is ignored, the block runs as it is.
     """
     previous = {signum: signal.getsignal(signum) for signum in _STOP_SIGNALS}
-    if threading.current_thread() is not threading.main_thread() or None in previous.values():
+    previous = {signum: handler for signum, handler in previous.items()
+                if handler is not None and handler is not signal.SIG_IGN}
+    if threading.current_thread() is not threading.main_thread():
         yield []
         return
     noted, owner = [], os.getpid()
 
     def note(signum, frame):
-        if os.getpid() == owner:
+        if os.getpid() == owner:   # not in a worker forked meanwhile: it ignores them
             noted.append(signum)
-        elif signum == signal.SIGTERM:
-            signal.signal(signum, signal.SIG_DFL)
-            signal.raise_signal(signum)
 
-    for signum in _STOP_SIGNALS:
+    for signum in previous:
         signal.signal(signum, note)
     try:
         yield noted
@@ -968,14 +1067,71 @@ def _stop_signals_deferred():
             signal.raise_signal(noted[0])
 
 
-def _init_worker(env):
-    """Pool initializer: make this worker's own environment; leave Ctrl-C to the parent, and
-    die quietly on the SIGTERM with which the parent stops its pool (whatever handler the
-    parent had installed, which a forked worker would inherit)."""
-    global _worker
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _worker = (_resolve_env(env)[0], {})
+def _worker_main(env, pipe, parent_ends, parent):
+    """A worker process (see `Workers`): make its own environment, then run every share of
+    tasks the parent sends, sending back ("rollouts", [Rollout, ...]) or ("error", exception),
+    until the parent closes the pipe or is gone; then end quietly, without a traceback."""
+    for signum in _STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+    for end in parent_ends:      # inherited on fork; closed, so the parent's close is our EOF
+        end.close()
+    _one_blas_thread()
+    batches, failure = {}, None
+    try:
+        env = _resolve_env(env)[0]
+    except Exception as error:   # sent back as the answer to the first share
+        failure = error
+    try:
+        while True:
+            while not pipe.poll(1.0):
+                if os.getppid() != parent:
+                    return       # the parent died without closing the pipe (SIGKILL)
+            tasks = pipe.recv()
+            try:
+                if failure is not None:
+                    raise failure
+                reply = ("rollouts", _run_tasks(env, batches, tasks))
+            except Exception as error:
+                reply = ("error", _picklable(error))
+            pipe.send(reply)
+    except (EOFError, OSError):
+        return                   # the parent closed the pipe or is gone
+
+
+def _picklable(error):
+    """The exception itself if it survives pickling, else a RuntimeError saying what it was."""
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:
+        return RuntimeError(f"in a worker process: {type(error).__name__}: {error}")
+
+
+def _one_blas_thread():
+    """Ask the OpenBLAS that numpy loaded to use one thread in this process, as threadpoolctl
+    does; returns whether it found one. (OPENBLAS_NUM_THREADS=1 does it too, but only before
+    numpy loads, and a forked worker inherits numpy loaded.) Processes that share the cores
+    run faster so, threaded BLAS only oversubscribes them; no result changes. Another BLAS,
+    or a system without /proc, is left as it is."""
+    import ctypes
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps
+                            if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        return False
+    for path in paths:
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("openblas_set_num_threads", "openblas_set_num_threads64_",
+                     "scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
+            setter = getattr(library, name, None)
+            if setter is not None:
+                setter(1)
+                return True
+    return False
 
 
 def _run_tasks(env, batches, tasks):
@@ -990,11 +1146,6 @@ def _run_tasks(env, batches, tasks):
     policies = [LinearPolicy(theta, mu, sigma) for theta, mu, sigma, _, _ in tasks]
     return rollout_batch(batches[len(tasks)], policies, seeds=[task[3] for task in tasks],
                          max_steps=tasks[0][4])
-
-
-def _run_tasks_in_worker(tasks):
-    """Run a share of an iteration's rollout tasks in this worker's environment."""
-    return _run_tasks(*_worker, tasks)
 
 
 def rollout_batch(batch, policies, *, seeds, max_steps=None):
@@ -1923,8 +2074,8 @@ def plan_resume(folder, given, demos_path):
 
 def run_training(config, folder, demos, state=None):
     """Train AILRS with a checkpoint and a progress line per iteration; returns (policy,
-    history, iteration reached, how training ended: "finished", "interrupted" or
-    "terminated")."""
+    history, iteration reached, the exit code: 0 finished, 130 Ctrl-C, 128 + the signal's
+    number for SIGTERM or SIGHUP)."""
     from expert import Expert
     from highway import Terminated
     workers = config.workers or os.cpu_count() or 1
@@ -1940,20 +2091,23 @@ def run_training(config, folder, demos, state=None):
         if config.eval_every and (t % config.eval_every == 0 or t == config.iters):
             # Measurement only, added to the record (and so to the checkpoint's history).
             record.update(learning_curve_point(env, snapshot.policy(), expert, config))
-        save_state(os.path.join(folder, "state.npz"), snapshot)
-        with open(progress_path, "a") as f:
-            f.write(_progress_row(record) + "\n")
-        last["state"] = snapshot
+        # A Ctrl-C or SIGTERM waits for the checkpoint, the progress row and `last` to agree.
+        with _stop_signals_deferred():
+            save_state(os.path.join(folder, "state.npz"), snapshot)
+            with open(progress_path, "a") as f:
+                f.write(_progress_row(record) + "\n")
+            last["state"] = snapshot
         print(_progress_line(record, config.iters, time.perf_counter() - started, first),
               flush=True)
 
-    ending = "finished"
+    ending, code = "finished", 0
     try:
         policy, history = train(highway_maker(config), demos, workers=workers,
                                 callback=checkpoint, state=state,
                                 **train_arguments(config, expert))
     except KeyboardInterrupt as interrupt:
         ending = "terminated" if isinstance(interrupt, Terminated) else "interrupted"
+        code = 128 + interrupt.signum if isinstance(interrupt, Terminated) else 130
         snapshot = last["state"]
         if snapshot is None:  # stopped during the first iteration: the initial policy
             policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
@@ -1963,6 +2117,12 @@ def run_training(config, folder, demos, state=None):
         print(f"\n{ending} after {len(history)} of {config.iters} iterations; the checkpoint "
               f"is {os.path.join(folder, 'state.npz')}; continue with: python ailrs.py "
               f"--resume {folder}", flush=True)
+    except WorkerDied as error:
+        done = 0 if last["state"] is None else last["state"].iteration
+        raise RuntimeError(
+            f"training stopped in iteration {done + 1}: {error} (out of memory, or a kill?); "
+            f"the checkpoint of iteration {done} stays in {folder}; continue with: python "
+            f"ailrs.py --resume {folder}") from None
     except FloatingPointError as error:
         done = 0 if last["state"] is None else last["state"].iteration
         raise RuntimeError(
@@ -1970,7 +2130,7 @@ def run_training(config, folder, demos, state=None):
             f"{done} stays in {folder}; a smaller --step-size (now {config.step_size:g}), "
             f"--noise ({config.noise:g}) or --disc-lr ({config.disc_lr:g}) should train") from None
     save_policy(os.path.join(folder, "policy.npz"), policy, config, len(history))
-    return policy, history, len(history), ending
+    return policy, history, len(history), code
 
 
 def run_evaluation(config, folder, policy, demos, history, iteration):
@@ -2004,7 +2164,8 @@ def run_evaluation(config, folder, policy, demos, history, iteration):
 
 def experiment(run):
     """The whole of `python ailrs.py` for a checked Run: demonstrations, AILRS, BC, evaluation.
-    Returns the exit code: 0, or 130 / 143 when Ctrl-C / SIGTERM stopped training."""
+    Returns the exit code: 0, or 130 / 143 / 129 when Ctrl-C / SIGTERM / SIGHUP stopped
+    training."""
     from expert import Expert, record, save
     config, folder = run.config, run.folder
     try:
@@ -2031,9 +2192,9 @@ def experiment(run):
                 _progress_text([] if run.state is None else run.state.history))
     if run.state is not None:
         print(f"resuming at iteration {run.state.iteration} of {config.iters}")
-    policy, history, iteration, ending = run_training(config, folder, demos, run.state)
+    policy, history, iteration, code = run_training(config, folder, demos, run.state)
     run_evaluation(config, folder, policy, demos, history, iteration)
-    return {"finished": 0, "interrupted": 130, "terminated": 143}[ending]
+    return code
 
 
 def evaluate_run(folder):

@@ -1153,24 +1153,35 @@ def frames_per_second(text):
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt so that the same code cleans up."""
+    """SIGTERM, or SIGHUP (the terminal closed), raised like Ctrl-C's KeyboardInterrupt so that
+    the same code cleans up; `signum` says which."""
+
+    def __init__(self, signum=signal.SIGTERM):
+        super().__init__(int(signum))
+        self.signum = int(signum)
 
 
 def _raise_terminated(signum, frame):
-    raise Terminated()
+    raise Terminated(signum)
+
+
+# What a command line handles like SIGTERM (SIGHUP does not exist on Windows).
+_TERMINATING = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP")
+                     if hasattr(signal, name))
 
 
 def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
-    the file system: Ctrl-C exits with 130 and SIGTERM with 143, each with one line, and an
-    OSError (a path that is missing, read-only, a file where a folder should be, ...) exits
-    with 1 and one line naming the path and what is wrong with it."""
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    the file system: Ctrl-C exits with 130, SIGTERM with 143 and SIGHUP with 129, each with one
+    line, and an OSError (a path that is missing, read-only, a file where a folder should be,
+    ...) exits with 1 and one line naming the path and what is wrong with it."""
+    previous = {signum: signal.signal(signum, _raise_terminated) for signum in _TERMINATING}
     try:
         return main(argv)
-    except Terminated:
-        print(f"\n{prog}: terminated", file=sys.stderr)
-        return 143
+    except Terminated as stop:
+        how = "" if stop.signum == signal.SIGTERM else f" ({signal.Signals(stop.signum).name})"
+        print(f"\n{prog}: terminated{how}", file=sys.stderr)
+        return 128 + stop.signum
     except KeyboardInterrupt:
         print(f"\n{prog}: interrupted", file=sys.stderr)
         return 130
@@ -1178,7 +1189,8 @@ def run_command_line(prog, main, argv=None):
         print(f"{prog}: error: {describe_os_error(error)}", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def describe_os_error(error):
