@@ -941,6 +941,7 @@ class Workers:
 
     def __init__(self, env, count):
         self.processes, self.pipes = [], []
+        self.busy = set()            # the workers that have a share and have not answered
         try:
             for _ in range(count):
                 ours, theirs = multiprocessing.Pipe()
@@ -983,6 +984,7 @@ class Workers:
         return results
 
     def _send(self, i, share):
+        self.busy.add(i)
         try:
             self.pipes[i].send(share)
         except OSError:             # BrokenPipeError: the worker is gone
@@ -991,7 +993,9 @@ class Workers:
     def _receive(self, i):
         try:
             if self.pipes[i].poll():
-                return self.pipes[i].recv()
+                reply = self.pipes[i].recv()
+                self.busy.discard(i)
+                return reply
         except (EOFError, OSError):
             pass
         self._died(i)
@@ -1007,10 +1011,13 @@ class Workers:
                          "before it sent back its rollouts")
 
     def stop(self):
-        """End every worker: close the pipes (an idle worker ends at once), then SIGKILL any
-        still there after STOP_JOIN_SECONDS (one stuck in a rollout, say)."""
+        """End every worker: close the pipes, at which an idle worker ends; SIGKILL one still
+        busy with a share nobody will read (the iteration was abandoned), and any still there
+        after STOP_JOIN_SECONDS."""
         for pipe in self.pipes:
             pipe.close()
+        for i in self.busy:
+            self.processes[i].kill()
         deadline = time.monotonic() + STOP_JOIN_SECONDS
         for process in self.processes:
             process.join(max(0.0, deadline - time.monotonic()))

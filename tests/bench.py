@@ -6,8 +6,10 @@
     python tests/bench.py --sweep search         # AILRS settings: agreement, speed, collisions (slow)
     python tests/bench.py --sweep discriminator  # a second round
     python tests/bench.py --dagger               # what agreement the linear policy class can reach
-    python tests/bench.py --signals 300          # Ctrl-C at random moments of training with 2
-                                                 # workers: how many stops hang (slow)
+    python tests/bench.py --signals 300          # Ctrl-C, a SIGTERM to the process group and a
+                                                 # SIGKILL to a worker at random moments of
+                                                 # training with 2 workers: how many stops hang,
+                                                 # how long they take (slow)
 
 Each speed is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process; a batch counts the steps of all
@@ -182,19 +184,28 @@ def dagger(rounds=8, episodes=20):
               f"collisions/100 {100 * held_out['collision'].mean():.0f}", flush=True)
 
 
+SIGNAL_MODES = ("deferred", "plain", "group-sigterm", "worker-kill")
+
+
 def _signals_child(mode):
     """--signals' child: train the experiment's highway with 2 workers again and again, each
-    time until a Ctrl-C; print "go" as a run starts and "stopped" as its KeyboardInterrupt
-    arrives. mode "plain" trains as ailrs did before it deferred the signals."""
+    time until it is stopped; print "go" as a run starts and "stopped" as the KeyboardInterrupt
+    (or, in mode worker-kill, ailrs.WorkerDied) comes out of train. Mode "plain" trains without
+    deferring the signals (`ailrs._stop_signals_deferred` a null context); "group-sigterm"
+    handles SIGTERM as the command line does."""
     import contextlib
     import faulthandler
     import signal
 
     import ailrs
+    import highway
     from expert import Expert, record
     if mode == "plain":
         ailrs._stop_signals_deferred = contextlib.nullcontext
+    if mode == "group-sigterm":
+        signal.signal(signal.SIGTERM, highway._raise_terminated)
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung stop: where it hangs
+    stops = (ailrs.WorkerDied,) if mode == "worker-kill" else (KeyboardInterrupt,)
     config = ailrs.Config()
     env = ailrs.make_highway(config)
     demos = record(env, Expert.for_env(env), 2, seed=0)
@@ -203,14 +214,23 @@ def _signals_child(mode):
         try:
             ailrs.train(ailrs.highway_maker(config), (demos.observations, demos.actions),
                         workers=2, **{**ailrs.train_arguments(config, None), "iters": 10 ** 6})
-        except KeyboardInterrupt:
+        except stops:
             print("stopped", flush=True)
 
 
+def _children(pid):
+    """The pids of a process's children (Linux's /proc)."""
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(word) for word in f.read().split()]
+
+
 def signals(trials, mode, seed=0, patience=30.0):
-    """Send `trials` Ctrl-C's (SIGINT), each a uniform 0.05-1.0 s after a run started, to a
-    child training with 2 workers; a stop that takes longer than `patience` seconds counts as
-    hung (the child is then killed and restarted). Prints the count and the stop times."""
+    """Stop a child training with 2 workers `trials` times, each a uniform 0.05-1.0 s after a
+    run started: by a Ctrl-C (SIGINT) to the child (modes deferred and plain), a SIGTERM to its
+    whole process group (group-sigterm: what `timeout`, `kill -- -PGID` or Slurm send), or a
+    SIGKILL to one of its workers (worker-kill). A stop that takes longer than `patience`
+    seconds counts as hung (the child is then killed and restarted). Prints the count and the
+    stop times."""
     import os
     import random
     import signal
@@ -227,7 +247,16 @@ def signals(trials, mode, seed=0, patience=30.0):
             raise SystemExit("tests/bench.py: the --signals child did not start a run")
         time.sleep(rng.uniform(0.05, 1.0))
         sent = time.perf_counter()
-        child.send_signal(signal.SIGINT)
+        if mode == "group-sigterm":
+            os.killpg(child.pid, signal.SIGTERM)
+        elif mode == "worker-kill":
+            workers = []
+            while len(workers) < 2 and time.perf_counter() - sent < patience:
+                workers = _children(child.pid)
+            sent = time.perf_counter()
+            os.kill(rng.choice(workers), signal.SIGKILL)
+        else:
+            child.send_signal(signal.SIGINT)
         try:
             assert lines.get(timeout=patience) == "stopped"
             stops.append(time.perf_counter() - sent)
@@ -245,7 +274,9 @@ def signals(trials, mode, seed=0, patience=30.0):
         os.killpg(child.pid, signal.SIGKILL)
         child.wait()
     stops = np.array(stops) if stops else np.zeros(1)
-    print(f"{mode:8s} {trials} Ctrl-C's: {hung} hung (no stop within {patience:.0f} s); "
+    what = {"deferred": "Ctrl-C's", "plain": "Ctrl-C's", "group-sigterm": "group SIGTERMs",
+            "worker-kill": "worker SIGKILLs"}[mode]
+    print(f"{mode:13s} {trials} {what}: {hung} hung (no stop within {patience:.0f} s); "
           f"stop took median {np.median(stops):.3f} s, 99th percentile "
           f"{np.percentile(stops, 99):.3f} s, max {stops.max():.3f} s", flush=True)
 
@@ -275,11 +306,12 @@ def main(argv=None):
                         help="the training seeds of every --sweep setting")
     parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
     parser.add_argument("--signals", type=int, metavar="TRIALS",
-                        help="Ctrl-C at random moments of training, as ailrs handles it and as it "
-                             "did before deferring the signals (slow)")
-    parser.add_argument("--signals-modes", nargs="+", choices=["deferred", "plain"],
-                        default=["deferred", "plain"], help="which ways --signals measures")
-    parser.add_argument("--signals-child", choices=["deferred", "plain"], help=argparse.SUPPRESS)
+                        help="stop training at random moments, TRIALS times a mode: Ctrl-C as "
+                             "ailrs handles it and without deferring it, SIGTERM to the process "
+                             "group, SIGKILL to a worker (slow)")
+    parser.add_argument("--signals-modes", nargs="+", choices=SIGNAL_MODES,
+                        default=list(SIGNAL_MODES), help="which ways --signals measures")
+    parser.add_argument("--signals-child", choices=SIGNAL_MODES, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.signals_child:
         _signals_child(args.signals_child)

@@ -13,6 +13,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 import traceback
 import tracemalloc
@@ -395,6 +396,105 @@ def test_a_signal_during_training_keeps_the_checkpoint(tmp_path, signum, code, e
     for key in ("theta", "mu", "sigma"):
         np.testing.assert_array_equal(np.load(folder / "policy.npz")[key],
                                       np.load(straight / "policy.npz")[key])
+
+
+def start_group(*args):
+    """ailrs.py in a process group of its own, as a batch system or `timeout` starts it."""
+    return subprocess.Popen([sys.executable, str(ROOT / "ailrs.py"), *map(str, args)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def children(pid):
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(word) for word in f.read().split()]
+
+
+def finish(proc, seconds=30):
+    """(stdout, stderr) of a process that must end within `seconds`; a hang fails the test
+    (and the whole group is killed) instead of hanging the suite."""
+    try:
+        return proc.communicate(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"no exit within {seconds} s: hung")
+
+
+def training_with_workers(folder):
+    """A run training with 2 workers, once its 3rd iteration is saved; and the workers' pids."""
+    proc = start_group("--iters", 2000, "--workers", 2, "--out", folder, *TINY)
+    progress = folder / "progress.csv"
+    if not wait_for(lambda: progress.exists() and len(progress.read_text().splitlines()) >= 4):
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("training did not start")
+    workers = children(proc.pid)
+    assert len(workers) == 2
+    return proc, workers
+
+
+def gone(pid):
+    return wait_for(lambda: not os.path.exists(f"/proc/{pid}") or
+                    Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z", 10)
+
+
+def test_sigterm_to_the_process_group_stops_training_and_its_workers(tmp_path):
+    # What `timeout`, `kill -- -PGID`, systemd and Slurm send: the workers ignore it and the
+    # parent stops them; it used to hang (workers dead, the parent waiting for their rollouts).
+    proc, workers = training_with_workers(tmp_path / "run")
+    os.killpg(proc.pid, signal.SIGTERM)
+    stdout, stderr = finish(proc)
+    assert proc.returncode == 143, stderr
+    assert stderr == "" and "terminated after" in stdout
+    assert all(gone(pid) for pid in workers)
+    assert ailrs.load_state(tmp_path / "run" / "state.npz").iteration >= 3
+
+
+def test_a_killed_worker_ends_training_with_one_line_and_the_checkpoint(tmp_path):
+    # The out-of-memory killer or a stray kill: the lost rollouts used to be waited for forever.
+    folder = tmp_path / "run"
+    proc, workers = training_with_workers(folder)
+    os.kill(workers[1], signal.SIGKILL)
+    stdout, stderr = finish(proc)
+    assert_one_line(subprocess.CompletedProcess([], proc.returncode, stdout, stderr), 1,
+                    "worker 2 of 2", f"pid {workers[1]}", "SIGKILL", f"--resume {folder}")
+    assert gone(workers[0])
+    done = ailrs.load_state(folder / "state.npz").iteration
+    r = run("ailrs.py", "--resume", folder, "--iters", done + 1)
+    assert r.returncode == 0, r.stderr
+
+
+def dying_env():
+    """A ToyEnv that kills its own process (a worker) at its first step."""
+    env = ToyEnv()
+    env.step = lambda action: os.kill(os.getpid(), signal.SIGKILL)
+    return env
+
+
+def failing_env():
+    env = ToyEnv()
+    env.step = lambda action: (_ for _ in ()).throw(ValueError("a bad action, says the env"))
+    return env
+
+
+def test_train_names_a_dead_worker_and_passes_on_a_workers_error():
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / "tests")!r}]
+        import multiprocessing, ailrs, test_faults
+        from toy_env import expert_demos
+        for make in (test_faults.dying_env, test_faults.failing_env):
+            try:
+                ailrs.train(make, expert_demos(2), iters=3, workers=2)
+            except Exception as error:
+                print(type(error).__name__, error, len(multiprocessing.active_children()))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    died, failed = r.stdout.splitlines()
+    assert died.startswith("WorkerDied worker ") and " of 2 " in died and "SIGKILL" in died
+    assert died.endswith(" 0")                      # no worker left behind
+    assert failed == "ValueError a bad action, says the env 0"
 
 
 # ------------------------------------------------------------------ demonstrations
