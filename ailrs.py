@@ -491,6 +491,8 @@ import multiprocessing.connection  # noqa: E402
 import os              # noqa: E402
 import pickle          # noqa: E402
 import signal          # noqa: E402
+import stat            # noqa: E402
+import sys             # noqa: E402
 import tempfile        # noqa: E402
 import threading       # noqa: E402
 import time            # noqa: E402
@@ -1276,18 +1278,27 @@ def write_atomic(path, write):
     mode), which is synced and renamed over ``path``, so ``path`` always holds either the old
     file or the complete new one, even if the process dies while writing.
 
-    The file gets the mode open() would give it (0666 less the umask), not mkstemp's 0600, and
-    temporary files that a killed process left behind for the same ``path`` are removed first.
+    ``path`` must be absent or a regular file: a folder, a device such as /dev/null, a pipe or
+    a symbolic link is never replaced (OSError). The file gets the mode open() would give it
+    (0666 less the umask), not mkstemp's 0600. Temporary files that a dead process left behind
+    for the same ``path`` are removed first (a live process's are its own: the temporary
+    file's name holds its pid). An OSError while writing (a full disk, say) names ``path``.
     """
     path = os.fspath(path)
     folder, name = os.path.split(os.path.abspath(path))
-    prefix = f".{name}.tmp-"
+    if os.path.lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode):
+        raise OSError(errno.EEXIST, "is not a regular file (a folder, a device, a link, ...); "
+                      "it is not replaced", path)
+    prefix = f".{name[:100]}.tmp-"   # short enough for any name the file system allows
     for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(prefix) + "*")):
+        owner = os.path.basename(stale)[len(prefix):].split("-")[0]
+        if owner.isdigit() and _process_exists(int(owner)):
+            continue
         try:
             os.unlink(stale)
         except FileNotFoundError:
             pass
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=prefix)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{prefix}{os.getpid()}-")
     try:
         mask = os.umask(0o022)   # read the umask (only by setting it), then restore it
         os.umask(mask)
@@ -1297,10 +1308,72 @@ def write_atomic(path, write):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as error:
+        _unlink_if_there(tmp)
+        raise OSError(error.errno, f"cannot write it ({error.strerror or error})",
+                      path) from None
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        _unlink_if_there(tmp)
         raise
+
+
+def _unlink_if_there(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _process_exists(pid):
+    """Whether a process with this pid exists (on this machine)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:     # another user's
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def file_lock(path, what):
+    """Hold the lock file ``path`` for the block, or raise an OSError naming the process that
+    holds it: one writer at a time for ``what`` (a run folder, a demonstrations file).
+
+    The lock is the operating system's (fcntl.flock on the open lock file), so it dies with its
+    process: a lock file a killed process left is stale, and is taken over. The file holds the
+    owner's pid and command line, for the message. Removed as the block ends. Where fcntl is
+    missing (Windows), the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            with os.fdopen(fd, "rb") as f:
+                owner = f.read(200).decode("utf-8", "replace").strip() or "another process"
+            raise OSError(errno.EBUSY, f"{what} is being written by process {owner}; wait "
+                          "for it to end, or stop it", path) from None
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(path))
+        except FileNotFoundError:   # its owner removed it meanwhile: lock the new one
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        program = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+        os.write(fd, f"{os.getpid()} ({program})\n".encode("utf-8", "replace"))
+        yield
+    finally:
+        _unlink_if_there(path)
+        os.close(fd)
 
 
 def npz_headers(path, max_bytes):
@@ -1756,14 +1829,17 @@ def evaluate(env, policy, expert, episodes, seed_base=EVAL_SEED_BASE):
 
 
 def summarize_results(per_policy):
-    """{policy: {metric: {"mean", "std"}}}, lane changes also normalised by the expert's mean."""
+    """{policy: {metric: {"mean", "std"}}}, lane changes also normalised by the expert's mean;
+    where the expert made no lane change that ratio has no denominator, and its mean and std
+    are None (null in results.json, "n/a" in the table)."""
     expert_lane_changes = float(np.mean(per_policy["expert"]["lane_changes"]))
     out = {}
     for name, m in per_policy.items():
         values = {
             "speed": m["speed"],
             "lane_changes": m["lane_changes"],
-            "lane_changes_normalized": m["lane_changes"] / max(expert_lane_changes, 1e-9),
+            "lane_changes_normalized": (m["lane_changes"] / expert_lane_changes
+                                        if expert_lane_changes > 0 else None),
             "lane_change_reward": m["lane_change_reward"],
             "overtakes": m["overtakes"],
             "collisions_per_100": 100.0 * m["collision"],
@@ -1771,7 +1847,8 @@ def summarize_results(per_policy):
             "agreement": m["agreement"],
             "action_switches": m["action_switches"],
         }
-        out[name] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))}
+        out[name] = {k: {"mean": None, "std": None} if v is None else
+                     {"mean": float(np.mean(v)), "std": float(np.std(v))}
                      for k, v in values.items()}
     return out
 
@@ -1786,15 +1863,23 @@ def format_results(results):
     lines = [f"{'':8s}" + "".join(f"{labels[k]:>19s}" for k in RESULT_METRICS)]
     for name, r in results.items():
         lines.append(f"{name:8s}" + "".join(
+            f"{'n/a':>11s}{'':8s}" if r[k]["mean"] is None else
             f"{r[k]['mean']:>11.2f} ± {r[k]['std']:<5.2f}" for k in RESULT_METRICS))
     for key, title in (("lane_changes_normalized", "Normalized number of lane changes (paper Fig. 2)"),
                        ("lane_change_reward", "Rewards of lane changes (paper Fig. 3)")):
         lines += ["", title]
-        top = max(abs(r[key]["mean"]) for r in results.values()) or 1.0
+        means = [r[key]["mean"] for r in results.values() if r[key]["mean"] is not None]
+        top = max(map(abs, means), default=0.0) or 1.0
         for name, r in results.items():
             value = r[key]["mean"]
-            lines.append(f"  {name:7s} {'#' * int(round(30 * abs(value) / top)):30s} {value:7.2f}")
+            bar = "" if value is None else "#" * int(round(30 * abs(value) / top))
+            shown = "n/a" if value is None else f"{value:.2f}"
+            lines.append(f"  {name:7s} {bar:30s} {shown:>7s}")
     return "\n".join(lines)
+
+
+def _or_nan(value):
+    return np.nan if value is None else value
 
 
 def plot_results(results, history, folder, curve=()):
@@ -1814,8 +1899,8 @@ def plot_results(results, history, folder, curve=()):
             ("lane_changes_normalized", "Normalized number of lane changes", "lane_changes.png"),
             ("lane_change_reward", "Rewards of lane changes", "lane_change_reward.png")):
         fig, ax = plt.subplots(figsize=(4, 3))
-        ax.bar(names, [results[n][key]["mean"] for n in names],
-               yerr=[results[n][key]["std"] for n in names], capsize=4)
+        ax.bar(names, [_or_nan(results[n][key]["mean"]) for n in names],
+               yerr=[_or_nan(results[n][key]["std"]) for n in names], capsize=4)
         ax.set_title(title)
         fig.tight_layout()
         fig.savefig(os.path.join(folder, fname), dpi=100)
@@ -1854,6 +1939,14 @@ def plot_results(results, history, folder, curve=()):
 
 # Most bytes of arrays a policy.npz may declare (checked before reading it).
 MAX_POLICY_BYTES = 2**26
+
+# Everything a run folder may hold: `--out` takes a folder that is new, empty, or holds these
+# alone (with a config.json of ours), and never a folder with anything else in it. While a
+# process writes a run folder it holds its LOCK_FILE (see `file_lock`).
+LOCK_FILE = "run.lock"
+RUN_FILES = ("config.json", "demos.npz", "progress.csv", "state.npz", "policy.npz",
+             "results.json", "lane_changes.png", "lane_change_reward.png",
+             "learning_curve.png", LOCK_FILE)
 
 
 def _write_text(path, text):
@@ -1912,6 +2005,11 @@ def read_config(folder):
                          "setting, so nothing is guessed")
     if unknown:
         raise ValueError(f"{path}: unknown setting(s) {unknown}")
+    # A run made on a machine with more cores: workers changes no result, so it is clamped.
+    workers = fields["workers"]
+    if isinstance(workers, int) and not isinstance(workers, bool) and \
+            workers > LIMITS["workers"][2]:
+        fields["workers"] = os.cpu_count() or 1
     config = Config(**fields)
     check_config(config, source=path)
     return config
@@ -2022,16 +2120,39 @@ def plan_new_run(given, out, demos_path):
     config = Config(**given)
     check_config(config)
     folder = out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.seed}")
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", folder)
-    if os.path.exists(os.path.join(folder, "state.npz")):
-        raise ValueError(f"{folder} already holds a run; use --resume {folder} or another --out")
+    check_new_run_folder(folder)
     demos = None
     if demos_path is not None:
         if not os.path.isfile(demos_path):
             raise ValueError(f"--demos {demos_path!r}: no such file")
         demos = _load_demos(demos_path, config)
     return Run(config, folder, demos, None)
+
+
+def check_new_run_folder(folder):
+    """A folder a new run may take: absent, empty, or one of our runs that stopped before its
+    first checkpoint (config.json of ours, and nothing but RUN_FILES and their temporary
+    files). ValueError for a run with a checkpoint or a folder holding anything else."""
+    if not os.path.exists(folder):
+        return
+    if not os.path.isdir(folder):
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", folder)
+    if os.path.exists(os.path.join(folder, "state.npz")):
+        raise ValueError(f"{folder} already holds a run; use --resume {folder} or another --out")
+    names = sorted(set(os.listdir(folder)) - {LOCK_FILE})
+    if not names:
+        return
+    others = [name for name in names if name not in RUN_FILES and not (
+        name.startswith(".") and ".tmp-" in name and name[1:name.index(".tmp-")] in RUN_FILES)]
+    if not others:   # run files alone: ours only with a config.json of ours
+        try:
+            read_config(folder)
+        except (OSError, ValueError):
+            others = [name for name in names if not name.startswith(".")]
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        raise ValueError(f"--out {folder} holds files that are not a run's ({shown}); a run "
+                         "takes a new or empty folder, so nothing of yours is overwritten")
 
 
 def plan_resume(folder, given, demos_path):
@@ -2101,7 +2222,7 @@ def run_training(config, folder, demos, state=None):
         # A Ctrl-C or SIGTERM waits for the checkpoint, the progress row and `last` to agree.
         with _stop_signals_deferred():
             save_state(os.path.join(folder, "state.npz"), snapshot)
-            with open(progress_path, "a") as f:
+            with open(progress_path, "a", encoding="utf-8") as f:
                 f.write(_progress_row(record) + "\n")
             last["state"] = snapshot
         print(_progress_line(record, config.iters, time.perf_counter() - started, first),
@@ -2175,12 +2296,6 @@ def experiment(run):
     training."""
     from expert import Expert, record, save
     config, folder = run.config, run.folder
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as error:
-        raise OSError(error.errno, f"cannot create the run folder ({error.strerror})",
-                      folder) from None
-    _check_folder(folder, writable=True)
     _write_text(os.path.join(folder, "config.json"),
                 json.dumps(dataclasses.asdict(config), indent=2) + "\n")
     print(f"run folder {folder}")
@@ -2204,6 +2319,24 @@ def experiment(run):
     return code
 
 
+def make_run_folder(folder):
+    """Create a new run's folder (and its parents), or an OSError naming it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot create the run folder ({error.strerror})",
+                      folder) from None
+
+
+@contextlib.contextmanager
+def run_folder_lock(folder):
+    """Hold a run folder's lock (LOCK_FILE, see `file_lock`) for the block: one writer at a
+    time. The folder must exist and be writable (else ValueError or an OSError naming it)."""
+    _check_folder(folder, writable=True)
+    with file_lock(os.path.join(folder, LOCK_FILE), f"the run folder {folder}"):
+        yield
+
+
 def evaluate_run(folder):
     """--eval: the comparison again for a saved run (its policy.npz and demos.npz)."""
     _check_folder(folder, writable=False)
@@ -2211,8 +2344,12 @@ def evaluate_run(folder):
     policy, _, iteration = _policy_for(folder, config)
     demos = _load_demos(os.path.join(folder, "demos.npz"), config)
     history = []
-    if os.path.isfile(os.path.join(folder, "state.npz")):
-        history = load_state(os.path.join(folder, "state.npz")).history[:iteration]
+    if os.path.isfile(os.path.join(folder, "state.npz")):   # it pins the demonstrations
+        state = load_state(os.path.join(folder, "state.npz"))
+        if state.config.get("demos_sha256") != demos_digest(demos):
+            raise ValueError(f"{folder}: demos.npz are not the demonstrations the run trained "
+                             "on (state.npz pins them by digest); BC would be fitted on others")
+        history = state.history[:iteration]
     _check_folder(folder, writable=True)
     run_evaluation(config, folder, policy, demos, history, iteration)
     return 0
@@ -2260,6 +2397,15 @@ def _config_docs():
     return docs
 
 
+def _path(text):
+    """An argparse type for a path: any text but an empty one (an unset $RUN, say), which would
+    otherwise mean "no path" and start a default training."""
+    import argparse
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path; give a file or folder name")
+    return text
+
+
 def _parser():
     from highway import OneLineParser, frames_per_second
     parser = OneLineParser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
@@ -2274,13 +2420,18 @@ def _parser():
                             metavar=field.name.upper(),
                             help=f"{docs[field.name]} (default {default}"
                             + ("" if words else f"; {_allowed(field.name)}") + ")")
-    parser.add_argument("--demos", metavar="PATH", help="reuse these demonstrations (.npz)")
-    parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<time>-seed<seed>)")
-    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
-    parser.add_argument("--eval", metavar="DIR", help="re-evaluate the saved policy in DIR")
-    parser.add_argument("--watch", metavar="DIR", help="watch the saved policy in DIR drive")
-    parser.add_argument("--fps", type=frames_per_second, default=8.0,
-                        help="frames a second for --watch (0: no pause; else 0.1 to 1000)")
+    parser.add_argument("--demos", metavar="PATH", type=_path,
+                        help="reuse these demonstrations (.npz)")
+    parser.add_argument("--out", metavar="DIR", type=_path,
+                        help="run folder, new or empty (default runs/<time>-seed<seed>)")
+    parser.add_argument("--resume", metavar="DIR", type=_path, help="continue the run in DIR")
+    parser.add_argument("--eval", metavar="DIR", type=_path,
+                        help="re-evaluate the saved policy in DIR")
+    parser.add_argument("--watch", metavar="DIR", type=_path,
+                        help="watch the saved policy in DIR drive")
+    parser.add_argument("--fps", type=frames_per_second, default=None,
+                        help="frames a second for --watch (default 8; 0: no pause; else 0.1 to "
+                        "1000)")
     return parser
 
 
@@ -2289,21 +2440,31 @@ def _main(argv):
     args = parser.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
              if getattr(args, f.name) is not None}
-    modes = [m for m in ("resume", "eval", "watch") if getattr(args, m)]
+    modes = [m for m in ("resume", "eval", "watch") if getattr(args, m) is not None]
     try:
         if len(modes) > 1:
             raise ValueError(f"use one of --resume, --eval, --watch, not {len(modes)}")
-        if modes and (given or args.out) and not args.resume:
-            raise ValueError(f"--{modes[0]} uses the run's own settings; give no others")
-        if args.watch:
-            return watch(args.watch, args.fps)
-        if args.eval:
-            return evaluate_run(args.eval)
-        if args.resume:
-            run = plan_resume(args.resume, given, args.demos)
-        else:
-            run = plan_new_run(given, args.out, args.demos)
-        return experiment(run)
+        mode = modes[0] if modes else None
+        if mode in ("eval", "watch") and (given or args.out is not None
+                                          or args.demos is not None):
+            raise ValueError(f"--{mode} uses the run's own settings; give no others")
+        if mode == "resume" and args.out is not None:
+            raise ValueError("--resume continues the run in its own folder; give no --out")
+        if args.fps is not None and mode != "watch":
+            raise ValueError("--fps is for --watch alone")
+        if args.watch is not None:
+            return watch(args.watch, 8.0 if args.fps is None else args.fps)
+        if args.eval is not None:
+            with run_folder_lock(args.eval):      # results.json and the figures are rewritten
+                return evaluate_run(args.eval)
+        if args.resume is not None:
+            with run_folder_lock(args.resume):
+                return experiment(plan_resume(args.resume, given, args.demos))
+        run = plan_new_run(given, args.out, args.demos)
+        make_run_folder(run.folder)
+        with run_folder_lock(run.folder):
+            check_new_run_folder(run.folder)      # again, now that no one else may write it
+            return experiment(run)
     except ValueError as error:
         parser.exit(2, f"ailrs.py: error: {error}\n")
     except RuntimeError as error:   # training could not go on (see run_training)

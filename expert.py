@@ -50,9 +50,9 @@ import zipfile
 
 import numpy as np
 
-# The project's one atomic file write and its header-only .npz check live in ailrs.py's
-# plumbing (ailrs imports nothing of ours at load, so this makes no cycle).
-from ailrs import npz_headers, write_atomic
+# The project's one atomic file write, its file lock and its header-only .npz check live in
+# ailrs.py's plumbing (ailrs imports nothing of ours at load, so this makes no cycle).
+from ailrs import file_lock, npz_headers, write_atomic
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
                      RIGHT, SEED, SEED_MAX, Highway, OneLineParser, frames_per_second, number_in,
                      play, run_command_line)
@@ -570,6 +570,9 @@ def main(argv=None):
         parser.error(f"--out {args.out!r} is a folder; give a file name such as demos.npz")
     if not args.out or args.out.endswith(os.sep):
         parser.error(f"--out {args.out!r} must name a file, such as demos.npz")
+    if os.path.lexists(args.out) and (os.path.islink(args.out) or not os.path.isfile(args.out)):
+        parser.error(f"--out {args.out!r} is not a regular file (a device, a link, ...), so it "
+                     "is not replaced; give a file name such as demos.npz")
     folder = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
         parser.error(f"cannot write --out {args.out!r}: folder {folder!r} is missing or "
@@ -584,8 +587,9 @@ def main(argv=None):
               f"overtakes {m['overtakes']:2d}  {'COLLISION' if m['collision'] else 'ok'}",
               flush=True)
 
-    demos = record(env, expert, args.episodes, args.seed, progress=progress)
-    save(args.out, demos)
+    with file_lock(args.out + ".lock", args.out):   # one writer at a time
+        demos = record(env, expert, args.episodes, args.seed, progress=progress)
+        save(args.out, demos)
     s = summarize(demos.metrics)
     print(f"saved {len(demos)} episodes, {len(demos.actions)} (state, action) pairs to "
           f"{args.out} in {time.perf_counter() - start:.1f} s: mean speed {s['speed'][0]:.1f} "

@@ -47,10 +47,15 @@ def test_run_folder_and_results(tiny_run):
     assert (results["iteration"], results["iters"], results["finished"]) == (3, 3, True)
     policies = results["policies"]
     assert set(policies) == {"expert", "ailrs", "bc"}
+    expert_changed_lanes = policies["expert"]["lane_changes"]["mean"] > 0
     for name in policies:
         assert set(policies[name]) == set(ailrs.RESULT_METRICS)
-        for metric in policies[name].values():
-            assert set(metric) == {"mean", "std"} and np.isfinite(metric["mean"])
+        for key, metric in policies[name].items():
+            assert set(metric) == {"mean", "std"}
+            if key == "lane_changes_normalized" and not expert_changed_lanes:
+                assert metric == {"mean": None, "std": None}    # no denominator: n/a
+            else:
+                assert np.isfinite(metric["mean"])
     assert policies["expert"]["agreement"]["mean"] == 1.0
     lines = (folder / "progress.csv").read_text().splitlines()
     assert lines[0].startswith("iteration,") and len(lines) == 4
