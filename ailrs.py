@@ -522,9 +522,17 @@ def _check_float(name, value, *, allow_zero=False):
     return float(value)
 
 
+def _real(name, value):
+    """`value` as a float64 array, if it holds real numbers (not complex, text or objects)."""
+    array = np.asarray(value)
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must hold real numbers; got dtype {array.dtype}")
+    return array.astype(np.float64, copy=False)
+
+
 def _check_array(name, value, shape):
     """Return `value` as a finite float64 array of `shape` (None in shape: any size there)."""
-    array = np.asarray(value, dtype=np.float64)
+    array = _real(name, value)
     wrong = any(s is not None and s != a for s, a in zip(shape, array.shape))
     if array.ndim != len(shape) or wrong:
         expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
@@ -536,7 +544,7 @@ def _check_array(name, value, shape):
 
 def _check_matrix(name, value):
     """Return `value` as a finite float64 2-D array with at least one row and column."""
-    array = np.asarray(value, dtype=np.float64)
+    array = _real(name, value)
     if array.ndim != 2 or array.shape[0] < 1 or array.shape[1] < 1:
         raise ValueError(f"{name} must be a 2-D array (p actions, n features); "
                          f"got shape {array.shape}")
@@ -717,8 +725,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         callback: called as callback(state, record) after every iteration, with a TrainState
             snapshot that training never changes afterwards (save it to checkpoint; keep the
             last one to survive Ctrl-C) and that iteration's history record. It may add keys
-            to the record (the experiment adds its learning-curve point), which the snapshot's
-            history then holds too; training never reads them.
+            to the record whose values are numbers (the experiment adds its learning-curve
+            point), which the snapshot's history then holds too; training never reads them.
         state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
             the same hyperparameters, and is not modified.
         oracle: None (AILRS), or a DIAGNOSTIC that is not imitation: a function from states
@@ -1499,9 +1507,7 @@ def load_state(path):
         if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
             raise ValueError("theta, the running statistic and the discriminator disagree in size")
         history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
-        if not isinstance(history, list) or len(history) != int(iteration) or \
-                not all(isinstance(record, dict) for record in history):
-            raise ValueError("history must be a list of one dict per completed iteration")
+        _check_history(history, int(iteration))
         _generator_from_state(rng_state)   # raises ValueError if the state is unusable
     except FileNotFoundError:
         raise
@@ -1512,6 +1518,41 @@ def load_state(path):
     return TrainState(int(iteration), theta, stat, disc, rng_state, history, config)
 
 
+def _check_history(history, iteration):
+    """A history as `train` writes it: one dict per completed iteration, record t with
+    "iteration": t, "info_mean" a dict of names to numbers, every other value a finite number."""
+    if not isinstance(history, list) or len(history) != iteration:
+        raise ValueError("history must be a list of one dict per completed iteration")
+    for t, record in enumerate(history):
+        if not isinstance(record, dict):
+            raise ValueError(f"history record {t} must be a dict; got {record!r}")
+        missing = sorted(set(_HISTORY_KEYS) - set(record))
+        if missing:
+            raise ValueError(f"history record {t} lacks {missing}")
+        if not (isinstance(record["iteration"], int) and record["iteration"] == t):
+            raise ValueError(f"history record {t} says iteration {record['iteration']!r}")
+        info = record["info_mean"]
+        if not (isinstance(info, dict) and all(map(_is_number, info.values()))):
+            raise ValueError(f"history record {t}: info_mean must map names to numbers; got "
+                             f"{info!r}")
+        odd = [key for key, value in record.items() if key != "info_mean" and not _is_number(value)]
+        if odd:
+            raise ValueError(f"history record {t}: {odd[0]} must be a finite number; got "
+                             f"{record[odd[0]]!r}")
+
+
+_HISTORY_KEYS = ("iteration", "d_expert", "d_policy", "reward_mean", "reward_max", "disc_loss",
+                 "sigma_r", "episode_length_mean", "env_return_mean", "info_mean",
+                 "states_seen", "theta_norm", "seconds")
+
+
+def _is_number(value):
+    """An int or a finite float (as JSON gives them), not a bool."""
+    if isinstance(value, bool):
+        return False
+    return isinstance(value, int) or (isinstance(value, float) and bool(np.isfinite(value)))
+
+
 def _generator_from_state(rng_state):
     """A numpy Generator (PCG64, what default_rng makes) set to `rng_state`; ValueError if bad."""
     if not isinstance(rng_state, dict) or rng_state.get("bit_generator") != "PCG64":
@@ -1519,7 +1560,7 @@ def _generator_from_state(rng_state):
     rng = np.random.Generator(np.random.PCG64())
     try:
         rng.bit_generator.state = rng_state
-    except (TypeError, KeyError, ValueError) as error:
+    except (TypeError, KeyError, ValueError, OverflowError) as error:
         raise ValueError(f"rng_state is not a usable PCG64 state: {error}") from error
     return rng
 

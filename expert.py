@@ -436,8 +436,9 @@ def load(path, env=None):
             if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT:
                 raise ValueError(f"{path!r}: not a {DEMOS_FORMAT} file (format "
                                  f"{meta.get('format') if isinstance(meta, dict) else None!r})")
+            _check_meta(path, meta)
             lengths = _read_lengths(path, f, headers)
-            layout = meta.get("observation_layout", [])
+            layout = meta["observation_layout"]
             _check_declared_shapes(path, headers, int(lengths.sum()), len(lengths), len(layout))
             raw = {k: f[k] for k in required if k != "meta"}
     except json.JSONDecodeError:
@@ -457,17 +458,41 @@ def load(path, env=None):
     if actions.size and (actions.min() < 0 or actions.max() >= len(ACTION_NAMES)):
         raise ValueError(f"{path!r}: actions outside 0..{len(ACTION_NAMES) - 1}")
     if env is not None and obs.shape[1] != env.observation_space.shape[0]:
-        recorded = meta.get("env_config", {}).get("n_rays", obs.shape[1] - 6)
+        recorded = meta["env_config"].get("n_rays", obs.shape[1] - 6)
         wanted = env.config["n_rays"]
         raise ValueError(f"{path!r}: observations have {obs.shape[1]} values (recorded with "
                          f"n_rays={recorded}) but the env in use produces "
                          f"{env.observation_space.shape[0]} (n_rays={wanted}); record them "
                          f"with python expert.py --n-rays {wanted}, or use --n-rays {recorded}")
+    if env is not None:
+        recorded = meta["env_config"]
+        for key in SAME_MEANING:
+            if key in recorded and recorded[key] != env.config[key]:
+                raise ValueError(f"{path!r}: recorded on a highway with {key}={recorded[key]!r}; "
+                                 f"the env in use has {key}={env.config[key]!r}, so the states "
+                                 "and actions would not mean the same")
     return Demonstrations(
         observations=obs.astype(np.float32), actions=actions.astype(np.int64),
         lengths=lengths.astype(np.int64), seeds=raw["seeds"].astype(np.int64),
         collided=raw["collided"].astype(bool),
         metrics={k: raw[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta=meta)
+
+
+# The highway settings that change what an observation or an action means: demonstrations are
+# used only on a highway that agrees on them (episode length and traffic may differ).
+SAME_MEANING = ("n_rays", "lidar_range", "lanes", "lane_width", "physics_hz", "decision_hz",
+                "speed_min_kmh", "speed_max_kmh", "speed_step_kmh", "lane_change_seconds")
+
+
+def _check_meta(path, meta):
+    """The metadata fields `load` reads, of the types `record` writes (ValueError if not)."""
+    for key, kind, noun in (("env_config", dict, "a JSON object"),
+                            ("observation_layout", list, "a list of names"),
+                            ("action_names", list, "a list of names")):
+        value = meta.get(key)
+        if not isinstance(value, kind) or (kind is list and
+                                           not all(isinstance(v, str) for v in value)):
+            raise ValueError(f"{path!r}: metadata {key} must be {noun}; got {value!r:.60}")
 
 
 def _read_lengths(path, f, headers):
