@@ -135,6 +135,16 @@ def edit_config(folder, **changes):
     ("ailrs.py", ["--watch", "x", "--fps", "nan"], ["--fps"]),
     ("ailrs.py", ["--watch", "x", "--fps", "1e-300"], ["--fps"]),
     ("ailrs.py", ["--watch", "x", "--fps", "1e-9"], ["--fps"]),
+    ("ailrs.py", ["--eval", ""], ["--eval", "an empty path"]),        # an unset $RUN
+    ("ailrs.py", ["--watch", ""], ["--watch", "an empty path"]),
+    ("ailrs.py", ["--resume", ""], ["--resume", "an empty path"]),
+    ("ailrs.py", ["--out", ""], ["--out", "an empty path"]),
+    ("ailrs.py", ["--demos", ""], ["--demos", "an empty path"]),
+    ("ailrs.py", ["--eval", "/no/run", "--demos", "x.npz"], ["--eval", "give no others"]),
+    ("ailrs.py", ["--watch", "/no/run", "--demos", "x.npz"], ["--watch", "give no others"]),
+    ("ailrs.py", ["--resume", "/no/run", "--out", "y"], ["--resume", "give no --out"]),
+    ("ailrs.py", ["--eval", "/no/run", "--fps", "3"], ["--fps is for --watch alone"]),
+    ("ailrs.py", ["--fps", "3"], ["--fps is for --watch alone"]),
     ("expert.py", ["--seed", BIG], ["--seed", "<= 4294967295"]),
     ("expert.py", ["--out", ""], ["--out", "must name a file"]),
     ("expert.py", ["--episodes", "0"], ["--episodes"]),
@@ -438,13 +448,15 @@ def gone(pid):
                     Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z", 10)
 
 
-def test_sigterm_to_the_process_group_stops_training_and_its_workers(tmp_path):
-    # What `timeout`, `kill -- -PGID`, systemd and Slurm send: the workers ignore it and the
-    # parent stops them; it used to hang (workers dead, the parent waiting for their rollouts).
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_sigterm_to_the_process_group_stops_training_and_its_workers(tmp_path, signum, code):
+    # What `timeout`, `kill -- -PGID`, systemd and Slurm send (and SIGHUP, a closed terminal):
+    # the workers ignore it and the parent stops them; it used to hang (the workers dead, the
+    # parent waiting for their rollouts).
     proc, workers = training_with_workers(tmp_path / "run")
-    os.killpg(proc.pid, signal.SIGTERM)
+    os.killpg(proc.pid, signum)
     stdout, stderr = finish(proc)
-    assert proc.returncode == 143, stderr
+    assert proc.returncode == code, stderr
     assert stderr == "" and "terminated after" in stdout
     assert all(gone(pid) for pid in workers)
     assert ailrs.load_state(tmp_path / "run" / "state.npz").iteration >= 3
@@ -578,3 +590,216 @@ def test_atomic_writes_honour_the_umask_and_clean_up_after_a_kill(tmp_path):
     assert (target.stat().st_mode & 0o777) == 0o640
     assert not stale.exists() and other.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [".other.json.tmp-x", "file.json"]
+
+
+def test_atomic_writes_refuse_what_is_not_a_regular_file(tmp_path):
+    # expert.py --out once turned a device node and a link to /dev/stdout into zip files.
+    fifo, link, target = tmp_path / "fifo", tmp_path / "link", tmp_path / "target"
+    os.mkfifo(fifo)
+    target.write_text("theirs")
+    link.symlink_to(target)
+    for path in (fifo, link, tmp_path):
+        with pytest.raises(OSError, match="not a regular file") as caught:
+            ailrs.write_atomic(path, lambda f: f.write(b"ours"))
+        assert caught.value.filename == str(path)
+    assert fifo.is_fifo() and link.is_symlink() and target.read_text() == "theirs"
+    for path in (fifo, link):
+        assert_one_line(run("expert.py", "--episodes", 1, "--out", path), 2, str(path),
+                        "not a regular file")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fifo", "link", "target"]
+
+
+def test_atomic_writes_name_the_file_and_keep_a_live_writers_temporary_file(tmp_path):
+    target = tmp_path / "file.json"
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live = tmp_path / f".file.json.tmp-{sleeper.pid}-abc"    # another writer, at work
+        live.write_text("half")
+
+        def disk_full(f):
+            raise OSError(28, "No space left on device")
+        with pytest.raises(OSError) as caught:
+            ailrs.write_atomic(target, disk_full)
+        assert caught.value.filename == str(target) and "No space" in str(caught.value)
+        assert live.exists() and not target.exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    ailrs.write_atomic(target, lambda f: f.write(b"{}"))      # its writer is dead: stale now
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.json"]
+    long_name = tmp_path / ("x" * 250)                        # the file system allows 255
+    ailrs.write_atomic(long_name, lambda f: f.write(b"ok"))
+    assert long_name.read_bytes() == b"ok"
+
+
+# ------------------------------------------------------------------ folders that are not ours
+def test_out_refuses_a_folder_that_holds_anything_but_a_run(tmp_path, run_copy):
+    # `expert.py` writes ./demos.npz; `ailrs.py --out .` used to replace it without a word.
+    env = Highway(**TINY_HIGHWAY)
+    mine, theirs = tmp_path / "mine", tmp_path / "theirs"
+    mine.mkdir()
+    save(mine / "demos.npz", record(env, Expert.for_env(env), 1, 0))
+    theirs.mkdir()
+    (theirs / "notes.txt").write_text("mine")
+    (theirs / "results.json").write_text("{}")
+    for folder, shown in ((mine, "demos.npz"), (theirs, "notes.txt")):
+        before = snapshot(folder)
+        assert_one_line(run("ailrs.py", "--out", folder, *TINY), 2, str(folder), shown,
+                        "not a run's")
+        assert snapshot(folder) == before
+    # A run of ours that stopped before its first checkpoint may start again.
+    for name in ("state.npz", "policy.npz", "results.json"):
+        (run_copy / name).unlink()
+    r = run("ailrs.py", "--iters", 1, "--workers", 1, "--out", run_copy, *TINY)
+    assert r.returncode == 0, r.stderr
+    assert ailrs.load_state(run_copy / "state.npz").iteration == 1
+
+
+def hold_lock(path):
+    """A process holding `path` as ailrs.file_lock does, until killed."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(f"""
+            import sys, time
+            sys.path.insert(0, {str(ROOT)!r})
+            import ailrs
+            with ailrs.file_lock({str(path)!r}, "it"):
+                print("locked", flush=True)
+                time.sleep(60)
+        """)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "locked"
+    return proc
+
+
+def test_a_second_writer_gets_one_line_naming_the_owner(run_copy, tmp_path):
+    # Two trainings with one --out, or --resume on a run still training, used to mix two runs
+    # in one folder; two expert.py --out deleted each other's temporary file.
+    before = snapshot(run_copy)
+    new = tmp_path / "new"
+    new.mkdir()
+    demos = tmp_path / "demos.npz"
+    owners = [hold_lock(run_copy / ailrs.LOCK_FILE), hold_lock(new / ailrs.LOCK_FILE),
+              hold_lock(str(demos) + ".lock")]
+    try:
+        for (script, *args), owner in (
+                (["ailrs.py", "--resume", run_copy, "--iters", 3], owners[0]),
+                (["ailrs.py", "--eval", run_copy], owners[0]),
+                (["ailrs.py", "--out", new, *TINY], owners[1]),
+                (["expert.py", "--episodes", 1, "--out", demos], owners[2])):
+            assert_one_line(run(script, *args), 1, "being written by process", str(owner.pid))
+    finally:
+        for owner in owners:
+            owner.kill()
+            owner.wait()
+    stale = run_copy / ailrs.LOCK_FILE          # its owner killed: a stale lock is left
+    assert stale.read_text().startswith(f"{owners[0].pid} ")
+    stale.unlink()
+    assert snapshot(run_copy) == before
+    assert not demos.exists()
+    stale.write_text(f"{owners[0].pid} (ailrs.py)\n")
+    r = run("ailrs.py", "--eval", run_copy)     # a stale lock is taken over, and removed
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists()
+    # The owner is dead: its lock file is stale, taken over, and gone after the run.
+    (run_copy / ailrs.LOCK_FILE).write_text(f"{owner.pid} (ailrs.py)\n")
+    r = run("ailrs.py", "--eval", run_copy)
+    assert r.returncode == 0, r.stderr
+    assert not (run_copy / ailrs.LOCK_FILE).exists()
+
+
+# ------------------------------------------------------------------ output encodings, ratios
+@pytest.mark.parametrize("environment", [dict(PYTHONIOENCODING="ascii"),
+                                         dict(LC_ALL="C", LANG="C", PYTHONUTF8="0",
+                                              PYTHONIOENCODING="")])
+def test_any_output_encoding_and_a_ratio_without_denominator(tmp_path, environment):
+    # The theta_t line used to end training with exit 2 of an encoding error; with no other
+    # vehicle the expert changes no lane, and "lane ch. / expert" read 7.5e9.
+    env = {**os.environ, **environment}
+    folder = tmp_path / "run"
+    r = subprocess.run([sys.executable, str(ROOT / "ailrs.py"), "--iters", "1", "--workers", "1",
+                        "--out", str(folder), *TINY, "--vehicles", "0"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120, env=env,
+                       errors="replace")
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert "_t: agreement" in r.stdout
+    normalized = json.loads((folder / "results.json").read_text())["policies"]
+    assert all(p["lane_changes_normalized"] == {"mean": None, "std": None}
+               for p in normalized.values())
+    assert "n/a" in r.stdout and "e+" not in r.stdout
+    for args in (["ailrs.py", "--help"], ["expert.py", "--compare", "1", "--n-rays", "8"]):
+        r = subprocess.run([sys.executable, str(ROOT / args[0]), *args[1:]], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120, env=env,
+                           errors="replace")
+        assert r.returncode == 0 and r.stderr == "", r.stderr
+
+
+# ------------------------------------------------------------------ a run folder, checked whole
+def test_eval_refuses_demonstrations_the_run_did_not_train_on(run_copy):
+    env = Highway(**TINY_HIGHWAY)
+    save(run_copy / "demos.npz", record(env, Expert.for_env(env), 2, 123))
+    before = snapshot(run_copy)
+    assert_one_line(run("ailrs.py", "--eval", run_copy), 2, "demos.npz",
+                    "not the demonstrations the run trained on")
+    assert snapshot(run_copy) == before
+
+
+def test_workers_from_a_bigger_machine_are_clamped(run_copy):
+    edit_config(run_copy, workers=100 * (os.cpu_count() or 1))
+    r = run("ailrs.py", "--eval", run_copy)
+    assert r.returncode == 0, r.stderr
+    r = run("ailrs.py", "--resume", run_copy, "--iters", 3, "--workers", 1)
+    assert r.returncode == 0, r.stderr
+
+
+def edit_state(folder, key, change):
+    path = folder / "state.npz"
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    value = json.loads(arrays[key].tobytes())
+    change(value)
+    arrays[key] = ailrs._json_array(value)
+    np.savez(path, **arrays)
+
+
+def edit_demos_meta(folder, key, value):
+    demos = expert.load(folder / "demos.npz")
+    demos.meta[key] = value
+    save(folder / "demos.npz", demos)
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda f: edit_state(f, "history", lambda h: h.__setitem__(0, {})), ["record 0 lacks"]),
+    (lambda f: edit_state(f, "history", lambda h: h[0].__setitem__("info_mean", 5)),
+     ["info_mean"]),
+    (lambda f: edit_state(f, "history", lambda h: h[1].__setitem__("iteration", "x")),
+     ["record 1 says iteration 'x'"]),
+    (lambda f: edit_state(f, "history", lambda h: h[1].__setitem__("eval_speed", "fast")),
+     ["eval_speed must be a finite number"]),
+    (lambda f: edit_state(f, "rng_state", lambda r: r["state"].__setitem__("state", 2**200)),
+     ["rng_state"]),
+    (lambda f: edit_demos_meta(f, "env_config", [1]), ["env_config must be a JSON object"]),
+    (lambda f: edit_demos_meta(f, "env_config", None), ["env_config must be a JSON object"]),
+    (lambda f: edit_demos_meta(f, "observation_layout", 5), ["observation_layout"]),
+    (lambda f: edit_demos_meta(f, "env_config", {**expert.load(f / "demos.npz").meta[
+        "env_config"], "lidar_range": 60.0}), ["lidar_range=60.0", "lidar_range=80.0"]),
+])
+def test_every_field_of_a_loaded_file_is_checked_before_anything_is_written(run_copy, edit,
+                                                                            words):
+    edit(run_copy)
+    before = snapshot(run_copy)
+    for args in (["--resume", run_copy, "--iters", 3], ["--eval", run_copy]):
+        assert_one_line(run("ailrs.py", *args), 2, *words)
+    assert snapshot(run_copy) == before
+
+
+def test_complex_theta_is_refused():
+    with pytest.raises(ValueError, match="real numbers"):
+        ailrs.LinearPolicy(np.ones((2, 3)) * 1j, np.zeros(3), np.ones(3))
+
+
+# ------------------------------------------------------------------ the parent killed
+def test_workers_end_quietly_when_the_parent_is_killed(tmp_path):
+    proc, workers = training_with_workers(tmp_path / "run")
+    proc.kill()                                  # SIGKILL: no chance to stop its workers
+    _, stderr = finish(proc)                     # returns once the workers closed stderr too
+    assert stderr == ""                          # no worker traceback
+    assert all(gone(pid) for pid in workers)
