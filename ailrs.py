@@ -747,7 +747,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
         stopped (a Ctrl-C or SIGTERM during their rollouts waits for them, at most
         STOP_GRACE_SECONDS: see `_stop_signals_deferred`); the last TrainState handed to
-        `callback` is consistent.
+        `callback` is consistent. WorkerDied (a RuntimeError) if a worker process dies (see
+        `Workers`); an exception raised in a worker comes out here.
     """
     iters = _check_int("iters", iters, 0)
     hp = _check_hyperparameters(

@@ -257,7 +257,8 @@ def run_episodes(env, policy, seeds):
         if act_batch is not None:
             action = np.asarray(act_batch(obs), dtype=np.int64)
         else:
-            action = np.array([int(policy(o)) if r else 0 for o, r in zip(obs, running)])
+            # as the policy gives them: the highway refuses 3.9 or True, never truncates them
+            action = np.array([policy(o) if r else 0 for o, r in zip(obs, running)])
         observations.append(obs)
         actions.append(action)
         obs, reward, _, _, info = batch.step(action)
@@ -281,7 +282,7 @@ def run_episode(env, policy, seed):
     observations, actions, infos, rewards = [], [], [], []
     done = False
     while not done:
-        action = int(policy(obs))
+        action = policy(obs)          # checked by env.step: 3.9 is refused, not truncated
         observations.append(obs)
         actions.append(action)
         obs, reward, terminated, truncated, info = env.step(action)

@@ -141,6 +141,7 @@ DEFAULTS = dict(
     traffic_behind=150.0,    # m, traffic window behind the ego (beyond the LIDAR range)
     traffic_ahead=250.0,     # m, traffic window ahead of the ego
 )
+MAX_LANES = 100   # more lanes than any highway has (a million would take the constructor hours)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -772,10 +773,12 @@ class HighwayBatch:
     def _validate_config(self):
         c = self.config
 
-        def whole(key, low):
+        def whole(key, low, high=None):
             value = c[key]
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{key} must be a whole number >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or \
+                    value < low or (high is not None and value > high):
+                allowed = f">= {low}" + ("" if high is None else f" and <= {high}")
+                raise ValueError(f"{key} must be a whole number {allowed}, got {value!r}")
 
         def positive(key):
             value = c[key]
@@ -783,7 +786,7 @@ class HighwayBatch:
                     and math.isfinite(value) and value > 0):
                 raise ValueError(f"{key} must be a finite number > 0, got {value!r}")
 
-        whole("lanes", 2)
+        whole("lanes", 2, MAX_LANES)
         whole("vehicles", 0)
         whole("physics_hz", 1)
         whole("decision_hz", 1)

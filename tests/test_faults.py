@@ -803,3 +803,17 @@ def test_workers_end_quietly_when_the_parent_is_killed(tmp_path):
     _, stderr = finish(proc)                     # returns once the workers closed stderr too
     assert stderr == ""                          # no worker traceback
     assert all(gone(pid) for pid in workers)
+
+
+def test_a_highway_of_a_million_lanes_is_refused_at_once():
+    with pytest.raises(ValueError, match="lanes must be a whole number >= 2 and <= 100"):
+        Highway(lanes=10**6)
+
+
+@pytest.mark.parametrize("action", [3.9, True, "3"])
+def test_recording_refuses_an_action_the_highway_refuses(action):
+    env = Highway(**TINY_HIGHWAY)
+    for episodes in (lambda: record(env, lambda obs: action, 1, 0),
+                     lambda: expert.run_episodes(env, lambda obs: action, [0])):
+        with pytest.raises(ValueError, match="action must be one of the ints"):
+            episodes()
