@@ -937,8 +937,9 @@ class Workers:
     killed while it holds one (the out-of-memory killer, a stray `kill`, a SIGTERM to the whole
     process group) leaves it held: Pool then waits for its lost task forever, re-forks the dead
     worker from a thread (while the main thread may be inside a multi-threaded BLAS call), and
-    can hang in terminate(); ProcessPoolExecutor stops its workers with SIGTERM, which workers
-    that leave stopping to the parent ignore. Here nothing is shared between workers: a worker
+    can hang in terminate(). ProcessPoolExecutor notices a dead worker (BrokenProcessPool) but
+    stops the others with SIGTERM, which workers that leave stopping to the parent ignore, so
+    its shutdown waits for whatever they still run. Here nothing is shared between workers: a worker
     that dies is seen at once by its process sentinel and ends the iteration with WorkerDied;
     none is ever replaced; stopping is closing the pipes, then SIGKILL for any worker still
     there after STOP_JOIN_SECONDS.
@@ -970,22 +971,12 @@ class Workers:
     def run(self, shares):
         """Worker i's rollouts of shares[i], for every i. A Ctrl-C or SIGTERM meanwhile waits for
         them, at most STOP_GRACE_SECONDS, then is raised (see `_stop_signals_deferred`)."""
+        replies = {}
         with _stop_signals_deferred() as noted:
             for i, share in enumerate(shares):
                 self._send(i, share)
-            replies, deadline = {}, None
-            while len(replies) < len(shares):
-                if noted and deadline is None:
-                    deadline = time.monotonic() + STOP_GRACE_SECONDS
-                if deadline is not None and time.monotonic() > deadline:
-                    return []            # the noted signal is raised as the block ends
-                waiting = [i for i in range(len(shares)) if i not in replies]
-                ready = multiprocessing.connection.wait(
-                    [self.pipes[i] for i in waiting]
-                    + [self.processes[i].sentinel for i in waiting], timeout=0.05)
-                for i in waiting:
-                    if self.pipes[i] in ready or self.processes[i].sentinel in ready:
-                        replies[i] = self._receive(i)
+            self._wait(replies, len(shares), noted)
+        self._wait(replies, len(shares), [])   # only if a noted signal's handler did not raise
         results = []
         for i in range(len(shares)):
             kind, value = replies[i]
@@ -993,6 +984,23 @@ class Workers:
                 raise value
             results.append(value)
         return results
+
+    def _wait(self, replies, count, noted):
+        """Fill replies {i: reply} from workers 0..count-1 until all are in, or until
+        STOP_GRACE_SECONDS after a signal was noted."""
+        deadline = None
+        while len(replies) < count:
+            if noted and deadline is None:
+                deadline = time.monotonic() + STOP_GRACE_SECONDS
+            if deadline is not None and time.monotonic() > deadline:
+                return
+            waiting = [i for i in range(count) if i not in replies]
+            ready = multiprocessing.connection.wait(
+                [self.pipes[i] for i in waiting]
+                + [self.processes[i].sentinel for i in waiting], timeout=0.05)
+            for i in waiting:
+                if self.pipes[i] in ready or self.processes[i].sentinel in ready:
+                    replies[i] = self._receive(i)
 
     def _send(self, i, share):
         self.busy.add(i)
