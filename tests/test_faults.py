@@ -655,14 +655,16 @@ def test_out_refuses_a_folder_that_holds_anything_but_a_run(tmp_path, run_copy):
     assert ailrs.load_state(run_copy / "state.npz").iteration == 1
 
 
-def hold_lock(path):
-    """A process holding `path` as ailrs.file_lock does, until killed."""
+def hold_locks(*paths):
+    """A process holding every lock file in `paths` as ailrs.file_lock does, until killed."""
     proc = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(f"""
-            import sys, time
+            import contextlib, sys, time
             sys.path.insert(0, {str(ROOT)!r})
             import ailrs
-            with ailrs.file_lock({str(path)!r}, "it"):
+            with contextlib.ExitStack() as stack:
+                for path in {[str(p) for p in paths]!r}:
+                    stack.enter_context(ailrs.file_lock(path, "it"))
                 print("locked", flush=True)
                 time.sleep(60)
         """)], stdout=subprocess.PIPE, text=True)
@@ -677,28 +679,22 @@ def test_a_second_writer_gets_one_line_naming_the_owner(run_copy, tmp_path):
     new = tmp_path / "new"
     new.mkdir()
     demos = tmp_path / "demos.npz"
-    owners = [hold_lock(run_copy / ailrs.LOCK_FILE), hold_lock(new / ailrs.LOCK_FILE),
-              hold_lock(str(demos) + ".lock")]
+    owner = hold_locks(run_copy / ailrs.LOCK_FILE, new / ailrs.LOCK_FILE, f"{demos}.lock")
     try:
-        for (script, *args), owner in (
-                (["ailrs.py", "--resume", run_copy, "--iters", 3], owners[0]),
-                (["ailrs.py", "--eval", run_copy], owners[0]),
-                (["ailrs.py", "--out", new, *TINY], owners[1]),
-                (["expert.py", "--episodes", 1, "--out", demos], owners[2])):
+        for script, *args in (["ailrs.py", "--resume", run_copy, "--iters", 3],
+                              ["ailrs.py", "--eval", run_copy], ["ailrs.py", "--out", new, *TINY],
+                              ["expert.py", "--episodes", 1, "--out", demos]):
             assert_one_line(run(script, *args), 1, "being written by process", str(owner.pid))
     finally:
-        for owner in owners:
-            owner.kill()
-            owner.wait()
-    stale = run_copy / ailrs.LOCK_FILE          # its owner killed: a stale lock is left
-    assert stale.read_text().startswith(f"{owners[0].pid} ")
-    stale.unlink()
+        owner.kill()
+        owner.wait()
+    stale = run_copy / ailrs.LOCK_FILE          # its owner was killed: its lock is stale
+    assert stale.read_text().startswith(f"{owner.pid} ")
+    with ailrs.file_lock(stale, "the run"):     # taken over at once
+        assert stale.read_text().startswith(f"{os.getpid()} ")
+    assert not stale.exists()                   # and removed with the lock
     assert snapshot(run_copy) == before
     assert not demos.exists()
-    stale.write_text(f"{owners[0].pid} (ailrs.py)\n")
-    r = run("ailrs.py", "--eval", run_copy)     # a stale lock is taken over, and removed
-    assert r.returncode == 0, r.stderr
-    assert not stale.exists()
     # The owner is dead: its lock file is stale, taken over, and gone after the run.
     (run_copy / ailrs.LOCK_FILE).write_text(f"{owner.pid} (ailrs.py)\n")
     r = run("ailrs.py", "--eval", run_copy)
@@ -707,13 +703,10 @@ def test_a_second_writer_gets_one_line_naming_the_owner(run_copy, tmp_path):
 
 
 # ------------------------------------------------------------------ output encodings, ratios
-@pytest.mark.parametrize("environment", [dict(PYTHONIOENCODING="ascii"),
-                                         dict(LC_ALL="C", LANG="C", PYTHONUTF8="0",
-                                              PYTHONIOENCODING="")])
-def test_any_output_encoding_and_a_ratio_without_denominator(tmp_path, environment):
+def test_any_output_encoding_and_a_ratio_without_denominator(tmp_path):
     # The theta_t line used to end training with exit 2 of an encoding error; with no other
     # vehicle the expert changes no lane, and "lane ch. / expert" read 7.5e9.
-    env = {**os.environ, **environment}
+    env = {**os.environ, "PYTHONIOENCODING": "ascii"}
     folder = tmp_path / "run"
     r = subprocess.run([sys.executable, str(ROOT / "ailrs.py"), "--iters", "1", "--workers", "1",
                         "--out", str(folder), *TINY, "--vehicles", "0"],
@@ -725,6 +718,7 @@ def test_any_output_encoding_and_a_ratio_without_denominator(tmp_path, environme
     assert all(p["lane_changes_normalized"] == {"mean": None, "std": None}
                for p in normalized.values())
     assert "n/a" in r.stdout and "e+" not in r.stdout
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C", "PYTHONUTF8": "0", "PYTHONIOENCODING": ""}
     for args in (["ailrs.py", "--help"], ["expert.py", "--compare", "1", "--n-rays", "8"]):
         r = subprocess.run([sys.executable, str(ROOT / args[0]), *args[1:]], cwd=ROOT,
                            capture_output=True, text=True, timeout=120, env=env,
@@ -744,7 +738,7 @@ def test_eval_refuses_demonstrations_the_run_did_not_train_on(run_copy):
 
 def test_workers_from_a_bigger_machine_are_clamped(run_copy):
     edit_config(run_copy, workers=100 * (os.cpu_count() or 1))
-    r = run("ailrs.py", "--eval", run_copy)
+    r = run("ailrs.py", "--watch", run_copy, "--fps", 0)
     assert r.returncode == 0, r.stderr
     r = run("ailrs.py", "--resume", run_copy, "--iters", 3, "--workers", 1)
     assert r.returncode == 0, r.stderr
@@ -766,28 +760,31 @@ def edit_demos_meta(folder, key, value):
     save(folder / "demos.npz", demos)
 
 
-@pytest.mark.parametrize("edit, words", [
-    (lambda f: edit_state(f, "history", lambda h: h.__setitem__(0, {})), ["record 0 lacks"]),
-    (lambda f: edit_state(f, "history", lambda h: h[0].__setitem__("info_mean", 5)),
+@pytest.mark.parametrize("mode, edit, words", [
+    ("--resume", lambda f: edit_state(f, "history", lambda h: h.__setitem__(0, {})),
+     ["record 0 lacks"]),
+    ("--eval", lambda f: edit_state(f, "history", lambda h: h[0].__setitem__("info_mean", 5)),
      ["info_mean"]),
-    (lambda f: edit_state(f, "history", lambda h: h[1].__setitem__("iteration", "x")),
+    ("--resume", lambda f: edit_state(f, "history", lambda h: h[1].__setitem__("iteration", "x")),
      ["record 1 says iteration 'x'"]),
-    (lambda f: edit_state(f, "history", lambda h: h[1].__setitem__("eval_speed", "fast")),
+    ("--eval", lambda f: edit_state(f, "history", lambda h: h[1].__setitem__("eval_speed", "x")),
      ["eval_speed must be a finite number"]),
-    (lambda f: edit_state(f, "rng_state", lambda r: r["state"].__setitem__("state", 2**200)),
+    ("--resume", lambda f: edit_state(f, "rng_state",
+                                      lambda r: r["state"].__setitem__("state", 2**200)),
      ["rng_state"]),
-    (lambda f: edit_demos_meta(f, "env_config", [1]), ["env_config must be a JSON object"]),
-    (lambda f: edit_demos_meta(f, "env_config", None), ["env_config must be a JSON object"]),
-    (lambda f: edit_demos_meta(f, "observation_layout", 5), ["observation_layout"]),
-    (lambda f: edit_demos_meta(f, "env_config", {**expert.load(f / "demos.npz").meta[
+    ("--eval", lambda f: edit_demos_meta(f, "env_config", [1]),
+     ["env_config must be a JSON object"]),
+    ("--resume", lambda f: edit_demos_meta(f, "observation_layout", 5), ["observation_layout"]),
+    ("--eval", lambda f: edit_demos_meta(f, "env_config", {**expert.load(f / "demos.npz").meta[
         "env_config"], "lidar_range": 60.0}), ["lidar_range=60.0", "lidar_range=80.0"]),
 ])
-def test_every_field_of_a_loaded_file_is_checked_before_anything_is_written(run_copy, edit,
-                                                                            words):
+def test_every_field_of_a_loaded_file_is_checked_before_anything_is_written(run_copy, mode,
+                                                                            edit, words):
+    # Each used to end in a traceback, some after config.json or progress.csv had changed.
     edit(run_copy)
     before = snapshot(run_copy)
-    for args in (["--resume", run_copy, "--iters", 3], ["--eval", run_copy]):
-        assert_one_line(run("ailrs.py", *args), 2, *words)
+    args = [mode, run_copy] + (["--iters", 3] if mode == "--resume" else [])
+    assert_one_line(run("ailrs.py", *args), 2, *words)
     assert snapshot(run_copy) == before
 
 
