@@ -1176,8 +1176,9 @@ _TERMINATING = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP")
 def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
     the file system: Ctrl-C exits with 130, SIGTERM with 143 and SIGHUP with 129, each with one
-    line; printing never fails on an output encoding without θ or ± (they print as "?"); an OSError (a path that is missing, read-only, a file where a folder should be,
-    ...) exits with 1 and one line naming the path and what is wrong with it."""
+    line; printing never fails on an output encoding without θ or ± (they print as "?"); an
+    OSError (a path that is missing, read-only, a file where a folder should be, ...) exits
+    with 1 and one line naming the path and what is wrong with it."""
     previous = {signum: signal.signal(signum, _raise_terminated) for signum in _TERMINATING}
     for stream in (sys.stdout, sys.stderr):   # any output encoding: "?" for what it lacks
         if hasattr(stream, "reconfigure"):
