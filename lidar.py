@@ -19,8 +19,10 @@ Three pymunk facts matter for a correct scan:
 * Speed: ``Space.segment_query_first`` wraps the C call ``cpSpaceSegmentQueryFirst`` and
   builds a Python result object each time, which costs four times the query itself. ``scan``
   makes the same C call directly with one reused result struct (about 0.7 µs a ray instead of
-  3); ``scan_reference`` does the same scan through the public method, and the tests check the
-  two agree.
+  3), through pymunk's private cffi module: the one place this project reaches past pymunk's
+  public API (see `chipmunk_segment_query` at the end). ``scan_reference`` does the same scan
+  through the public method; where pymunk lacks the C call, ``scan`` uses it, and the tests
+  check the two agree.
 * pymunk caches each shape's bounding box and refreshes it only in ``Space.step`` or
   ``Space.reindex_shapes_for_body``. A body teleported by setting ``body.position`` is, until
   then, invisible to segment queries at its new place (and still "seen" at its old one). Pass
@@ -31,7 +33,6 @@ import math
 
 import numpy as np
 import pymunk
-from pymunk._chipmunk_cffi import ffi, lib
 
 
 class Lidar:
@@ -58,7 +59,8 @@ class Lidar:
         # Ray directions relative to the heading, computed once: angle_k = 2πk / n_rays.
         self.angles = 2.0 * np.pi * np.arange(self.n_rays) / self.n_rays
         self._fan = self.max_range * np.stack([np.cos(self.angles), np.sin(self.angles)], axis=1)
-        self._hit = ffi.new("cpSegmentQueryInfo *")  # reused by every query of `scan`
+        # chipmunk's query and one result struct reused by every ray, or None: the public route.
+        self._chipmunk = chipmunk_segment_query()
 
     def ray_ends(self, position, heading):
         """End points (n_rays, 2) of the rays from ``position`` for a car facing ``heading``."""
@@ -88,12 +90,16 @@ class Lidar:
         """One `scan` in each of many spaces: from ``positions[b]`` facing ``headings[b]`` in
         ``spaces[b]``; array (len(spaces), n_rays). The readings are those of `scan`, with the
         numpy work done once for all the scans (a batch of highway episodes uses this)."""
+        if self._chipmunk is None:   # this pymunk lacks the C call: the public scan, one by one
+            return np.array([self.scan_reference(space, position, heading, exclude)
+                             for space, position, heading in zip(spaces, positions, headings)]
+                            ).reshape(len(spaces), self.n_rays)
         ray_filter = self._filter(exclude)
         starts = [(float(x), float(y)) for x, y in positions]
         rotations = [[[math.cos(h), math.sin(h)], [-math.sin(h), math.cos(h)]] for h in headings]
         # The heading-0 fan rotated into every heading (as `ray_ends` does it, one at a time).
         ends = np.matmul(self._fan, np.array(rotations)) + np.array(starts)[:, None, :]
-        query, hit, radius = lib.cpSpaceSegmentQueryFirst, self._hit, self.radius
+        query, hit, radius = *self._chipmunk, self.radius
         out = []
         # One segment query a ray: chipmunk returns the first shape hit (NULL for none) and
         # fills `hit.alpha`, the fraction of the segment travelled before hitting it.
@@ -107,7 +113,8 @@ class Lidar:
         """The same scan as `scan` through pymunk's public ``Space.segment_query_first``
         (slower): one query a ray, from the sensor to ``ray_ends(position, heading)[k]``,
         reading the first hit's distance (its ``alpha``, the fraction of the ray travelled, times
-        ``max_range``), or ``max_range`` where the ray hits nothing."""
+        ``max_range``), or ``max_range`` where the ray hits nothing. Through the public API only
+        (the lidar-scan exercise): neither `scan_many` nor its C calls."""
         for body in moved:
             space.reindex_shapes_for_body(body)
         ray_filter = self._filter(exclude)
@@ -124,3 +131,22 @@ class Lidar:
     @staticmethod
     def _filter(exclude):
         return pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ exclude)
+
+
+# ------------------------------------------------------------------ pymunk's C library
+def chipmunk_segment_query():
+    """chipmunk's ``cpSpaceSegmentQueryFirst`` and a result struct to reuse, through pymunk's
+    private cffi module, or None where this pymunk does not offer them.
+
+    The only call into pymunk's internals in this project. pymunk 7.4 (the version setup.cfg
+    installs) has it; another pymunk may not, and then `Lidar.scan_many` scans with
+    `scan_reference`, through the public ``Space.segment_query_first``: the same C query, the
+    same readings up to the rounding of the rays' end points, slower (a batch of highway
+    episodes steps at about 1.6 to 1.9 times the time). ``Space._space``, the C pointer
+    `scan_many` passes, comes with the same module.
+    """
+    try:
+        from pymunk._chipmunk_cffi import ffi, lib
+        return lib.cpSpaceSegmentQueryFirst, ffi.new("cpSegmentQueryInfo *")
+    except Exception:   # ImportError, AttributeError, cffi's error for an unknown struct
+        return None
