@@ -814,3 +814,29 @@ def test_recording_refuses_an_action_the_highway_refuses(action):
                      lambda: expert.run_episodes(env, lambda obs: action, [0])):
         with pytest.raises(ValueError, match="action must be one of the ints"):
             episodes()
+
+
+def test_a_ctrl_c_right_after_a_checkpoint_keeps_the_policy_of_that_checkpoint(tmp_path):
+    # The Ctrl-C arrives just as state.npz of iteration 2 is written: policy.npz must be that
+    # iteration's too (it used to be left one iteration behind, 3 times in 32).
+    folder = tmp_path / "run"
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        import ailrs
+        save_state = ailrs.save_state
+
+        def save_then_ctrl_c(path, state):
+            save_state(path, state)
+            if state.iteration == 2:
+                os.kill(os.getpid(), signal.SIGINT)
+        ailrs.save_state = save_then_ctrl_c
+        sys.exit(ailrs.main({["--iters", "5", "--workers", "1", "--out", str(folder), *TINY]!r}))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 130, r.stderr
+    assert "interrupted after 2 of 5 iterations" in r.stdout
+    state = ailrs.load_state(folder / "state.npz")
+    with np.load(folder / "policy.npz") as policy:
+        assert int(policy["iteration"]) == state.iteration == 2
+        np.testing.assert_array_equal(policy["theta"], state.theta)
