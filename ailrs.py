@@ -1139,9 +1139,10 @@ def _picklable(error):
 def _one_blas_thread():
     """Ask the OpenBLAS that numpy loaded to use one thread in this process, as threadpoolctl
     does; returns whether it found one. (OPENBLAS_NUM_THREADS=1 does it too, but only before
-    numpy loads, and a forked worker inherits numpy loaded.) Processes that share the cores
-    run faster so, threaded BLAS only oversubscribes them; no result changes. Another BLAS,
-    or a system without /proc, is left as it is."""
+    numpy loads, and a forked worker inherits numpy loaded.) Worker processes already share
+    the cores, so BLAS threads of their own would only oversubscribe them; no result changes
+    (the workers' rollouts equal the single process's, a test checks it). Another BLAS, or a
+    system without /proc, is left as it is."""
     import ctypes
     try:
         with open("/proc/self/maps") as maps:
