@@ -490,8 +490,12 @@ import glob            # noqa: E402
 import hashlib         # noqa: E402
 import json            # noqa: E402
 import multiprocessing  # noqa: E402
+import multiprocessing.connection  # noqa: E402
 import os              # noqa: E402
+import pickle          # noqa: E402
 import signal          # noqa: E402
+import stat            # noqa: E402
+import sys             # noqa: E402
 import tempfile        # noqa: E402
 import threading       # noqa: E402
 import time            # noqa: E402
@@ -521,9 +525,17 @@ def _check_float(name, value, *, allow_zero=False):
     return float(value)
 
 
+def _real(name, value):
+    """`value` as a float64 array, if it holds real numbers (not complex, text or objects)."""
+    array = np.asarray(value)
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must hold real numbers; got dtype {array.dtype}")
+    return array.astype(np.float64, copy=False)
+
+
 def _check_array(name, value, shape):
     """Return `value` as a finite float64 array of `shape` (None in shape: any size there)."""
-    array = np.asarray(value, dtype=np.float64)
+    array = _real(name, value)
     wrong = any(s is not None and s != a for s, a in zip(shape, array.shape))
     if array.ndim != len(shape) or wrong:
         expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
@@ -535,7 +547,7 @@ def _check_array(name, value, shape):
 
 def _check_matrix(name, value):
     """Return `value` as a finite float64 2-D array with at least one row and column."""
-    array = np.asarray(value, dtype=np.float64)
+    array = _real(name, value)
     if array.ndim != 2 or array.shape[0] < 1 or array.shape[1] < 1:
         raise ValueError(f"{name} must be a 2-D array (p actions, n features); "
                          f"got shape {array.shape}")
@@ -716,8 +728,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         callback: called as callback(state, record) after every iteration, with a TrainState
             snapshot that training never changes afterwards (save it to checkpoint; keep the
             last one to survive Ctrl-C) and that iteration's history record. It may add keys
-            to the record (the experiment adds its learning-curve point), which the snapshot's
-            history then holds too; training never reads them.
+            to the record whose values are numbers (the experiment adds its learning-curve
+            point), which the snapshot's history then holds too; training never reads them.
         state: a TrainState (e.g. from load_state) to continue from. It must come from a run with
             the same hyperparameters, and is not modified.
         oracle: None (AILRS), or a DIAGNOSTIC that is not imitation: a function from states
@@ -738,7 +750,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         ValueError: on bad arguments. KeyboardInterrupt propagates after the worker processes are
         stopped (a Ctrl-C or SIGTERM during their rollouts waits for them, at most
         STOP_GRACE_SECONDS: see `_stop_signals_deferred`); the last TrainState handed to
-        `callback` is consistent.
+        `callback` is consistent. WorkerDied (a RuntimeError) if a worker process dies (see
+        `Workers`); an exception raised in a worker comes out here.
     """
     iters = _check_int("iters", iters, 0)
     hp = _check_hyperparameters(
@@ -766,8 +779,8 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
                                                           iters)
         if workers > 1 and t < iters:
             with _stop_signals_deferred():
-                pool = multiprocessing.Pool(workers, initializer=_init_worker, initargs=(env,))
-        collect = functools.partial(_collect, env_instance, pool, workers, hp.max_steps, {})
+                pool = Workers(env, workers)
+        collect = functools.partial(_collect, env_instance, pool, hp.max_steps, {})
         record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
         theta, stat, disc = algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc,
                                         rng, hp, iters=iters, after_iteration=record,
@@ -775,8 +788,7 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     finally:
         if pool is not None:
             with _stop_signals_deferred():
-                pool.terminate()
-                pool.join()
+                pool.stop()
         if made_here and hasattr(env_instance, "close"):
             env_instance.close()
 
@@ -894,13 +906,9 @@ class _IterationRecorder:
         self.started = time.perf_counter()
 
 
-# The rollouts of an iteration, in this process or in worker processes. Each worker owns one
-# environment, made (or unpickled) once in `_init_worker`, and the batches it makes of it; this
-# global is assigned only inside worker processes, never in the parent and never at import.
-_worker = None
+# The rollouts of an iteration: in this process, or in worker processes (`Workers`).
 
-
-def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
+def _collect(env, workers, max_steps, batches, thetas, mu, sigma, seeds):
     """`collect` for `algorithm_1`: one Rollout per (theta, env seed), in order.
 
     An env that can step many episodes at once (it has ``batch_of(size)``, as the highway
@@ -909,58 +917,175 @@ def _collect(env, pool, workers, max_steps, batches, thetas, mu, sigma, seeds):
     `batches` keeps the batches made so far, by size, for the next iteration.
     """
     tasks = [(theta, mu, sigma, seed, max_steps) for theta, seed in zip(thetas, seeds)]
-    if pool is None:
+    if workers is None:
         return _run_tasks(env, batches, tasks)
-    rollouts = [None] * len(tasks)   # worker i runs tasks i, i + workers, i + 2 workers, ...
-    # PLUMBING: a Ctrl-C or SIGTERM waits for the workers to finish this iteration's rollouts,
-    # then is raised here (see `_stop_signals_deferred`); `train` then stops the pool.
-    with _stop_signals_deferred() as noted:
-        shares = pool.map_async(_run_tasks_in_worker, [tasks[i::workers] for i in range(workers)])
-        while not (shares.ready() or noted):
-            shares.wait(0.05)
-        shares.wait(STOP_GRACE_SECONDS)   # after a signal, at most this long (a worker is stuck)
-    shares = shares.get()
-    for i, share in enumerate(shares):
-        rollouts[i::workers] = share
+    count = len(workers.processes)
+    rollouts = [None] * len(tasks)   # worker i runs tasks i, i + count, i + 2 count, ...
+    for i, share in enumerate(workers.run([tasks[i::count] for i in range(count)])):
+        rollouts[i::count] = share
     return rollouts
 
 
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-STOP_GRACE_SECONDS = 10.0   # how long a Ctrl-C or SIGTERM waits for the workers' rollouts
+class WorkerDied(RuntimeError):
+    """A worker process ended (killed, out of memory, ...) before it sent back its rollouts."""
+
+
+class Workers:
+    """PLUMBING: `count` worker processes for the rollouts, each with its own environment and a
+    pipe of its own to this process. `run` hands worker i the i-th share of an iteration's
+    tasks and returns their rollouts; `stop` ends every worker, always within a few seconds.
+
+    Why not multiprocessing.Pool or concurrent.futures.ProcessPoolExecutor: their workers share
+    one task queue and one result queue, each guarded by a lock between processes. A worker
+    killed while it holds one (the out-of-memory killer, a stray `kill`, a SIGTERM to the whole
+    process group) leaves it held: Pool then waits for its lost task forever, re-forks the dead
+    worker from a thread (while the main thread may be inside a multi-threaded BLAS call), and
+    can hang in terminate(). ProcessPoolExecutor notices a dead worker (BrokenProcessPool) but
+    stops the others with SIGTERM, which workers that leave stopping to the parent ignore, so
+    its shutdown waits for whatever they still run. Here nothing is shared between workers: a worker
+    that dies is seen at once by its process sentinel and ends the iteration with WorkerDied;
+    none is ever replaced; stopping is closing the pipes, then SIGKILL for any worker still
+    there after STOP_JOIN_SECONDS.
+
+    A worker ignores Ctrl-C, SIGTERM and SIGHUP: a signal to the whole process group (what
+    Ctrl-C in a terminal, `timeout`, `kill -- -PGID`, systemd or Slurm send) is for the parent,
+    which finishes or abandons the iteration (see `_stop_signals_deferred`) and then stops its
+    workers. A worker whose parent is gone ends quietly. Each worker runs BLAS on one thread
+    (`_one_blas_thread`): the processes already share the cores.
+    """
+
+    def __init__(self, env, count):
+        self.processes, self.pipes = [], []
+        self.busy = set()            # the workers that have a share and have not answered
+        try:
+            for _ in range(count):
+                ours, theirs = multiprocessing.Pipe()
+                process = multiprocessing.Process(
+                    target=_worker_main, daemon=True,
+                    args=(env, theirs, self.pipes + [ours], os.getpid()))
+                process.start()
+                theirs.close()
+                self.processes.append(process)
+                self.pipes.append(ours)
+        except BaseException:
+            self.stop()
+            raise
+
+    def run(self, shares):
+        """Worker i's rollouts of shares[i], for every i. A Ctrl-C or SIGTERM meanwhile waits for
+        them, at most STOP_GRACE_SECONDS, then is raised (see `_stop_signals_deferred`)."""
+        replies = {}
+        with _stop_signals_deferred() as noted:
+            for i, share in enumerate(shares):
+                self._send(i, share)
+            self._wait(replies, len(shares), noted)
+        self._wait(replies, len(shares), [])   # only if a noted signal's handler did not raise
+        results = []
+        for i in range(len(shares)):
+            kind, value = replies[i]
+            if kind == "error":
+                raise value
+            results.append(value)
+        return results
+
+    def _wait(self, replies, count, noted):
+        """Fill replies {i: reply} from workers 0..count-1 until all are in, or until
+        STOP_GRACE_SECONDS after a signal was noted."""
+        deadline = None
+        while len(replies) < count:
+            if noted and deadline is None:
+                deadline = time.monotonic() + STOP_GRACE_SECONDS
+            if deadline is not None and time.monotonic() > deadline:
+                return
+            waiting = [i for i in range(count) if i not in replies]
+            ready = multiprocessing.connection.wait(
+                [self.pipes[i] for i in waiting]
+                + [self.processes[i].sentinel for i in waiting], timeout=0.05)
+            for i in waiting:
+                if self.pipes[i] in ready or self.processes[i].sentinel in ready:
+                    replies[i] = self._receive(i)
+
+    def _send(self, i, share):
+        self.busy.add(i)
+        try:
+            self.pipes[i].send(share)
+        except OSError:             # BrokenPipeError: the worker is gone
+            self._died(i)
+
+    def _receive(self, i):
+        try:
+            if self.pipes[i].poll():
+                reply = self.pipes[i].recv()
+                self.busy.discard(i)
+                return reply
+        except (EOFError, OSError):
+            pass
+        self._died(i)
+
+    def _died(self, i):
+        process = self.processes[i]
+        process.join(1.0)
+        code = process.exitcode
+        how = ("is still running but closed its pipe" if code is None else
+               f"was killed by signal {-code} ({signal.Signals(-code).name})" if code < 0 else
+               f"exited with code {code}")
+        raise WorkerDied(f"worker {i + 1} of {len(self.processes)} (pid {process.pid}) {how} "
+                         "before it sent back its rollouts")
+
+    def stop(self):
+        """End every worker: close the pipes, at which an idle worker ends; SIGKILL one still
+        busy with a share nobody will read (the iteration was abandoned), and any still there
+        after STOP_JOIN_SECONDS."""
+        for pipe in self.pipes:
+            pipe.close()
+        for i in self.busy:
+            self.processes[i].kill()
+        deadline = time.monotonic() + STOP_JOIN_SECONDS
+        for process in self.processes:
+            process.join(max(0.0, deadline - time.monotonic()))
+        for process in self.processes:
+            if process.is_alive():
+                process.kill()
+            process.join(STOP_JOIN_SECONDS)
+
+
+_STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                      if hasattr(signal, name))
+STOP_GRACE_SECONDS = 2.0    # how long a Ctrl-C or SIGTERM waits for the workers' rollouts
+STOP_JOIN_SECONDS = 1.0     # how long stopping waits for a worker to end before SIGKILL
 
 
 @contextlib.contextmanager
 def _stop_signals_deferred():
-    """Defer Ctrl-C (SIGINT) and SIGTERM for the block: they are noted, not raised, and the
-    first one is delivered to its own handler as the block ends (KeyboardInterrupt, or
+    """Defer Ctrl-C (SIGINT), SIGTERM and SIGHUP for the block: they are noted, not raised,
+    and the first one is delivered to its own handler as the block ends (KeyboardInterrupt, or
     `highway.Terminated`). Yields the list of the signals noted so far.
 
-    Why: Python raises KeyboardInterrupt wherever the main thread happens to be. Raised while the
-    workers are sending back their rollouts, it has pool.terminate() kill a worker that may hold
-    the lock of the pool's result queue, and terminate() then waits for that lock forever
-    (CPython's Pool does so: CI hung once so). Deferred until the rollouts are in, the signal
-    stops an idle pool, which ends cleanly. (Blocking the signals with pthread_sigmask is not
-    enough: the kernel then hands them to another thread, numpy's BLAS threads for one, and
-    Python still runs the handler in the main thread.) A process forked meanwhile (a worker)
-    ignores Ctrl-C and dies of SIGTERM, as `_init_worker` then arranges for good.
-    `python tests/bench.py --signals` measures both ways. Only the main thread receives
-    signals and may set handlers: elsewhere, and where a handler was not set from Python, the
-    block runs as it is.
+    Why: Python raises KeyboardInterrupt wherever the main thread happens to be. Deferred, the
+    signal finds the workers idle and their pipes empty (`Workers.run` waits for the
+    iteration's rollouts, at most STOP_GRACE_SECONDS), so what the run keeps is always a whole
+    iteration's, and stopping the workers never races their replies. (With multiprocessing.Pool
+    the race hung terminate() on a lock a killed worker held: CI hung once so. Blocking the
+    signals with pthread_sigmask is not enough: the kernel then hands them to another thread,
+    numpy's BLAS threads for one, and Python still runs the handler in the main thread.) A
+    process forked meanwhile (a worker) ignores them, as `_worker_main` then arranges for good.
+    `python tests/bench.py --signals` measures the stops. Only the main thread receives
+    signals and may set handlers: elsewhere, and for a signal whose handler was not set from
+    Python or is ignored, the block runs as it is.
     """
     previous = {signum: signal.getsignal(signum) for signum in _STOP_SIGNALS}
-    if threading.current_thread() is not threading.main_thread() or None in previous.values():
+    previous = {signum: handler for signum, handler in previous.items()
+                if handler is not None and handler is not signal.SIG_IGN}
+    if threading.current_thread() is not threading.main_thread():
         yield []
         return
     noted, owner = [], os.getpid()
 
     def note(signum, frame):
-        if os.getpid() == owner:
+        if os.getpid() == owner:   # not in a worker forked meanwhile: it ignores them
             noted.append(signum)
-        elif signum == signal.SIGTERM:
-            signal.signal(signum, signal.SIG_DFL)
-            signal.raise_signal(signum)
 
-    for signum in _STOP_SIGNALS:
+    for signum in previous:
         signal.signal(signum, note)
     try:
         yield noted
@@ -971,14 +1096,72 @@ def _stop_signals_deferred():
             signal.raise_signal(noted[0])
 
 
-def _init_worker(env):
-    """Pool initializer: make this worker's own environment; leave Ctrl-C to the parent, and
-    die quietly on the SIGTERM with which the parent stops its pool (whatever handler the
-    parent had installed, which a forked worker would inherit)."""
-    global _worker
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _worker = (_resolve_env(env)[0], {})
+def _worker_main(env, pipe, parent_ends, parent):
+    """A worker process (see `Workers`): make its own environment, then run every share of
+    tasks the parent sends, sending back ("rollouts", [Rollout, ...]) or ("error", exception),
+    until the parent closes the pipe or is gone; then end quietly, without a traceback."""
+    for signum in _STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+    for end in parent_ends:      # inherited on fork; closed, so the parent's close is our EOF
+        end.close()
+    _one_blas_thread()
+    batches, failure = {}, None
+    try:
+        env = _resolve_env(env)[0]
+    except Exception as error:   # sent back as the answer to the first share
+        failure = error
+    try:
+        while True:
+            while not pipe.poll(1.0):
+                if os.getppid() != parent:
+                    return       # the parent died without closing the pipe (SIGKILL)
+            tasks = pipe.recv()
+            try:
+                if failure is not None:
+                    raise failure
+                reply = ("rollouts", _run_tasks(env, batches, tasks))
+            except Exception as error:
+                reply = ("error", _picklable(error))
+            pipe.send(reply)
+    except (EOFError, OSError):
+        return                   # the parent closed the pipe or is gone
+
+
+def _picklable(error):
+    """The exception itself if it survives pickling, else a RuntimeError saying what it was."""
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:
+        return RuntimeError(f"in a worker process: {type(error).__name__}: {error}")
+
+
+def _one_blas_thread():
+    """Ask the OpenBLAS that numpy loaded to use one thread in this process, as threadpoolctl
+    does; returns whether it found one. (OPENBLAS_NUM_THREADS=1 does it too, but only before
+    numpy loads, and a forked worker inherits numpy loaded.) Worker processes already share
+    the cores, so BLAS threads of their own would only oversubscribe them; no result changes
+    (the workers' rollouts equal the single process's, a test checks it). Another BLAS, or a
+    system without /proc, is left as it is."""
+    import ctypes
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps
+                            if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        return False
+    for path in paths:
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("openblas_set_num_threads", "openblas_set_num_threads64_",
+                     "scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
+            setter = getattr(library, name, None)
+            if setter is not None:
+                setter(1)
+                return True
+    return False
 
 
 def _run_tasks(env, batches, tasks):
@@ -993,11 +1176,6 @@ def _run_tasks(env, batches, tasks):
     policies = [LinearPolicy(theta, mu, sigma) for theta, mu, sigma, _, _ in tasks]
     return rollout_batch(batches[len(tasks)], policies, seeds=[task[3] for task in tasks],
                          max_steps=tasks[0][4])
-
-
-def _run_tasks_in_worker(tasks):
-    """Run a share of an iteration's rollout tasks in this worker's environment."""
-    return _run_tasks(*_worker, tasks)
 
 
 def rollout_batch(batch, policies, *, seeds, max_steps=None):
@@ -1121,18 +1299,27 @@ def write_atomic(path, write):
     mode), which is synced and renamed over ``path``, so ``path`` always holds either the old
     file or the complete new one, even if the process dies while writing.
 
-    The file gets the mode open() would give it (0666 less the umask), not mkstemp's 0600, and
-    temporary files that a killed process left behind for the same ``path`` are removed first.
+    ``path`` must be absent or a regular file: a folder, a device such as /dev/null, a pipe or
+    a symbolic link is never replaced (OSError). The file gets the mode open() would give it
+    (0666 less the umask), not mkstemp's 0600. Temporary files that a dead process left behind
+    for the same ``path`` are removed first (a live process's are its own: the temporary
+    file's name holds its pid). An OSError while writing (a full disk, say) names ``path``.
     """
     path = os.fspath(path)
     folder, name = os.path.split(os.path.abspath(path))
-    prefix = f".{name}.tmp-"
+    if os.path.lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode):
+        raise OSError(errno.EEXIST, "is not a regular file (a folder, a device, a link, ...); "
+                      "it is not replaced", path)
+    prefix = f".{name[:100]}.tmp-"   # short enough for any name the file system allows
     for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(prefix) + "*")):
+        owner = os.path.basename(stale)[len(prefix):].split("-")[0]
+        if owner.isdigit() and _process_exists(int(owner)):
+            continue
         try:
             os.unlink(stale)
         except FileNotFoundError:
             pass
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=prefix)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{prefix}{os.getpid()}-")
     try:
         mask = os.umask(0o022)   # read the umask (only by setting it), then restore it
         os.umask(mask)
@@ -1142,10 +1329,72 @@ def write_atomic(path, write):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as error:
+        _unlink_if_there(tmp)
+        raise OSError(error.errno, f"cannot write it ({error.strerror or error})",
+                      path) from None
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        _unlink_if_there(tmp)
         raise
+
+
+def _unlink_if_there(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _process_exists(pid):
+    """Whether a process with this pid exists (on this machine)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:     # another user's
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def file_lock(path, what):
+    """Hold the lock file ``path`` for the block, or raise an OSError naming the process that
+    holds it: one writer at a time for ``what`` (a run folder, a demonstrations file).
+
+    The lock is the operating system's (fcntl.flock on the open lock file), so it dies with its
+    process: a lock file a killed process left is stale, and is taken over. The file holds the
+    owner's pid and command line, for the message. Removed as the block ends. Where fcntl is
+    missing (Windows), the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            with os.fdopen(fd, "rb") as f:
+                owner = f.read(200).decode("utf-8", "replace").strip() or "another process"
+            raise OSError(errno.EBUSY, f"{what} is being written by process {owner}; wait "
+                          "for it to end, or stop it", path) from None
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(path))
+        except FileNotFoundError:   # its owner removed it meanwhile: lock the new one
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        program = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+        os.write(fd, f"{os.getpid()} ({program})\n".encode("utf-8", "replace"))
+        yield
+    finally:
+        _unlink_if_there(path)
+        os.close(fd)
 
 
 def npz_headers(path, max_bytes):
@@ -1271,9 +1520,7 @@ def load_state(path):
         if stat.mean.shape[0] != theta.shape[1] or disc.weights.shape != theta.shape:
             raise ValueError("theta, the running statistic and the discriminator disagree in size")
         history, config, rng_state = texts["history"], texts["config"], texts["rng_state"]
-        if not isinstance(history, list) or len(history) != int(iteration) or \
-                not all(isinstance(record, dict) for record in history):
-            raise ValueError("history must be a list of one dict per completed iteration")
+        _check_history(history, int(iteration))
         _generator_from_state(rng_state)   # raises ValueError if the state is unusable
     except FileNotFoundError:
         raise
@@ -1284,6 +1531,41 @@ def load_state(path):
     return TrainState(int(iteration), theta, stat, disc, rng_state, history, config)
 
 
+def _check_history(history, iteration):
+    """A history as `train` writes it: one dict per completed iteration, record t with
+    "iteration": t, "info_mean" a dict of names to numbers, every other value a finite number."""
+    if not isinstance(history, list) or len(history) != iteration:
+        raise ValueError("history must be a list of one dict per completed iteration")
+    for t, record in enumerate(history):
+        if not isinstance(record, dict):
+            raise ValueError(f"history record {t} must be a dict; got {record!r}")
+        missing = sorted(set(_HISTORY_KEYS) - set(record))
+        if missing:
+            raise ValueError(f"history record {t} lacks {missing}")
+        if not (isinstance(record["iteration"], int) and record["iteration"] == t):
+            raise ValueError(f"history record {t} says iteration {record['iteration']!r}")
+        info = record["info_mean"]
+        if not (isinstance(info, dict) and all(map(_is_number, info.values()))):
+            raise ValueError(f"history record {t}: info_mean must map names to numbers; got "
+                             f"{info!r}")
+        odd = [key for key, value in record.items() if key != "info_mean" and not _is_number(value)]
+        if odd:
+            raise ValueError(f"history record {t}: {odd[0]} must be a finite number; got "
+                             f"{record[odd[0]]!r}")
+
+
+_HISTORY_KEYS = ("iteration", "d_expert", "d_policy", "reward_mean", "reward_max", "disc_loss",
+                 "sigma_r", "episode_length_mean", "env_return_mean", "info_mean",
+                 "states_seen", "theta_norm", "seconds")
+
+
+def _is_number(value):
+    """An int or a finite float (as JSON gives them), not a bool."""
+    if isinstance(value, bool):
+        return False
+    return isinstance(value, int) or (isinstance(value, float) and bool(np.isfinite(value)))
+
+
 def _generator_from_state(rng_state):
     """A numpy Generator (PCG64, what default_rng makes) set to `rng_state`; ValueError if bad."""
     if not isinstance(rng_state, dict) or rng_state.get("bit_generator") != "PCG64":
@@ -1291,7 +1573,7 @@ def _generator_from_state(rng_state):
     rng = np.random.Generator(np.random.PCG64())
     try:
         rng.bit_generator.state = rng_state
-    except (TypeError, KeyError, ValueError) as error:
+    except (TypeError, KeyError, ValueError, OverflowError) as error:
         raise ValueError(f"rng_state is not a usable PCG64 state: {error}") from error
     return rng
 
@@ -1604,14 +1886,17 @@ def evaluate(env, policy, expert, episodes, seed_base=EVAL_SEED_BASE):
 
 
 def summarize_results(per_policy):
-    """{policy: {metric: {"mean", "std"}}}, lane changes also normalised by the expert's mean."""
+    """{policy: {metric: {"mean", "std"}}}, lane changes also normalised by the expert's mean;
+    where the expert made no lane change that ratio has no denominator, and its mean and std
+    are None (null in results.json, "n/a" in the table)."""
     expert_lane_changes = float(np.mean(per_policy["expert"]["lane_changes"]))
     out = {}
     for name, m in per_policy.items():
         values = {
             "speed": m["speed"],
             "lane_changes": m["lane_changes"],
-            "lane_changes_normalized": m["lane_changes"] / max(expert_lane_changes, 1e-9),
+            "lane_changes_normalized": (m["lane_changes"] / expert_lane_changes
+                                        if expert_lane_changes > 0 else None),
             "lane_change_reward": m["lane_change_reward"],
             "overtakes": m["overtakes"],
             "collisions_per_100": 100.0 * m["collision"],
@@ -1619,7 +1904,8 @@ def summarize_results(per_policy):
             "agreement": m["agreement"],
             "action_switches": m["action_switches"],
         }
-        out[name] = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))}
+        out[name] = {k: {"mean": None, "std": None} if v is None else
+                     {"mean": float(np.mean(v)), "std": float(np.std(v))}
                      for k, v in values.items()}
     return out
 
@@ -1634,15 +1920,23 @@ def format_results(results):
     lines = [f"{'':8s}" + "".join(f"{labels[k]:>19s}" for k in RESULT_METRICS)]
     for name, r in results.items():
         lines.append(f"{name:8s}" + "".join(
+            f"{'n/a':>11s}{'':8s}" if r[k]["mean"] is None else
             f"{r[k]['mean']:>11.2f} ± {r[k]['std']:<5.2f}" for k in RESULT_METRICS))
     for key, title in (("lane_changes_normalized", "Normalized number of lane changes (paper Fig. 2)"),
                        ("lane_change_reward", "Rewards of lane changes (paper Fig. 3)")):
         lines += ["", title]
-        top = max(abs(r[key]["mean"]) for r in results.values()) or 1.0
+        means = [r[key]["mean"] for r in results.values() if r[key]["mean"] is not None]
+        top = max(map(abs, means), default=0.0) or 1.0
         for name, r in results.items():
             value = r[key]["mean"]
-            lines.append(f"  {name:7s} {'#' * int(round(30 * abs(value) / top)):30s} {value:7.2f}")
+            bar = "" if value is None else "#" * int(round(30 * abs(value) / top))
+            shown = "n/a" if value is None else f"{value:.2f}"
+            lines.append(f"  {name:7s} {bar:30s} {shown:>7s}")
     return "\n".join(lines)
+
+
+def _or_nan(value):
+    return np.nan if value is None else value
 
 
 def plot_results(results, history, folder, curve=()):
@@ -1662,8 +1956,8 @@ def plot_results(results, history, folder, curve=()):
             ("lane_changes_normalized", "Normalized number of lane changes", "lane_changes.png"),
             ("lane_change_reward", "Rewards of lane changes", "lane_change_reward.png")):
         fig, ax = plt.subplots(figsize=(4, 3))
-        ax.bar(names, [results[n][key]["mean"] for n in names],
-               yerr=[results[n][key]["std"] for n in names], capsize=4)
+        ax.bar(names, [_or_nan(results[n][key]["mean"]) for n in names],
+               yerr=[_or_nan(results[n][key]["std"]) for n in names], capsize=4)
         ax.set_title(title)
         fig.tight_layout()
         fig.savefig(os.path.join(folder, fname), dpi=100)
@@ -1702,6 +1996,14 @@ def plot_results(results, history, folder, curve=()):
 
 # Most bytes of arrays a policy.npz may declare (checked before reading it).
 MAX_POLICY_BYTES = 2**26
+
+# Everything a run folder may hold: `--out` takes a folder that is new, empty, or holds these
+# alone (with a config.json of ours), and never a folder with anything else in it. While a
+# process writes a run folder it holds its LOCK_FILE (see `file_lock`).
+LOCK_FILE = "run.lock"
+RUN_FILES = ("config.json", "demos.npz", "progress.csv", "state.npz", "policy.npz",
+             "results.json", "lane_changes.png", "lane_change_reward.png",
+             "learning_curve.png", LOCK_FILE)
 
 
 def _write_text(path, text):
@@ -1760,6 +2062,11 @@ def read_config(folder):
                          "setting, so nothing is guessed")
     if unknown:
         raise ValueError(f"{path}: unknown setting(s) {unknown}")
+    # A run made on a machine with more cores: workers changes no result, so it is clamped.
+    workers = fields["workers"]
+    if isinstance(workers, int) and not isinstance(workers, bool) and \
+            workers > LIMITS["workers"][2]:
+        fields["workers"] = os.cpu_count() or 1
     config = Config(**fields)
     check_config(config, source=path)
     return config
@@ -1870,16 +2177,39 @@ def plan_new_run(given, out, demos_path):
     config = Config(**given)
     check_config(config)
     folder = out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.seed}")
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", folder)
-    if os.path.exists(os.path.join(folder, "state.npz")):
-        raise ValueError(f"{folder} already holds a run; use --resume {folder} or another --out")
+    check_new_run_folder(folder)
     demos = None
     if demos_path is not None:
         if not os.path.isfile(demos_path):
             raise ValueError(f"--demos {demos_path!r}: no such file")
         demos = _load_demos(demos_path, config)
     return Run(config, folder, demos, None)
+
+
+def check_new_run_folder(folder):
+    """A folder a new run may take: absent, empty, or one of our runs that stopped before its
+    first checkpoint (config.json of ours, and nothing but RUN_FILES and their temporary
+    files). ValueError for a run with a checkpoint or a folder holding anything else."""
+    if not os.path.exists(folder):
+        return
+    if not os.path.isdir(folder):
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", folder)
+    if os.path.exists(os.path.join(folder, "state.npz")):
+        raise ValueError(f"{folder} already holds a run; use --resume {folder} or another --out")
+    names = sorted(set(os.listdir(folder)) - {LOCK_FILE})
+    if not names:
+        return
+    others = [name for name in names if name not in RUN_FILES and not (
+        name.startswith(".") and ".tmp-" in name and name[1:name.index(".tmp-")] in RUN_FILES)]
+    if not others:   # run files alone: ours only with a config.json of ours
+        try:
+            read_config(folder)
+        except (OSError, ValueError):
+            others = [name for name in names if not name.startswith(".")]
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        raise ValueError(f"--out {folder} holds files that are not a run's ({shown}); a run "
+                         "takes a new or empty folder, so nothing of yours is overwritten")
 
 
 def plan_resume(folder, given, demos_path):
@@ -1929,8 +2259,8 @@ def plan_resume(folder, given, demos_path):
 
 def run_training(config, folder, demos, state=None):
     """Train AILRS with a checkpoint and a progress line per iteration; returns (policy,
-    history, iteration reached, how training ended: "finished", "interrupted" or
-    "terminated")."""
+    history, iteration reached, the exit code: 0 finished, 130 Ctrl-C, 128 + the signal's
+    number for SIGTERM or SIGHUP)."""
     from expert import Expert
     from highway import Terminated
     workers = config.workers or os.cpu_count() or 1
@@ -1946,20 +2276,23 @@ def run_training(config, folder, demos, state=None):
         if config.eval_every and (t % config.eval_every == 0 or t == config.iters):
             # Measurement only, added to the record (and so to the checkpoint's history).
             record.update(learning_curve_point(env, snapshot.policy(), expert, config))
-        save_state(os.path.join(folder, "state.npz"), snapshot)
-        with open(progress_path, "a") as f:
-            f.write(_progress_row(record) + "\n")
-        last["state"] = snapshot
+        # A Ctrl-C or SIGTERM waits for the checkpoint, the progress row and `last` to agree.
+        with _stop_signals_deferred():
+            save_state(os.path.join(folder, "state.npz"), snapshot)
+            with open(progress_path, "a", encoding="utf-8") as f:
+                f.write(_progress_row(record) + "\n")
+            last["state"] = snapshot
         print(_progress_line(record, config.iters, time.perf_counter() - started, first),
               flush=True)
 
-    ending = "finished"
+    ending, code = "finished", 0
     try:
         policy, history = train(highway_maker(config), demos, workers=workers,
                                 callback=checkpoint, state=state,
                                 **train_arguments(config, expert))
     except KeyboardInterrupt as interrupt:
         ending = "terminated" if isinstance(interrupt, Terminated) else "interrupted"
+        code = 128 + interrupt.signum if isinstance(interrupt, Terminated) else 130
         snapshot = last["state"]
         if snapshot is None:  # stopped during the first iteration: the initial policy
             policy = LinearPolicy.initial(env.action_space.n, env.observation_space.shape[0])
@@ -1969,6 +2302,12 @@ def run_training(config, folder, demos, state=None):
         print(f"\n{ending} after {len(history)} of {config.iters} iterations; the checkpoint "
               f"is {os.path.join(folder, 'state.npz')}; continue with: python ailrs.py "
               f"--resume {folder}", flush=True)
+    except WorkerDied as error:
+        done = 0 if last["state"] is None else last["state"].iteration
+        raise RuntimeError(
+            f"training stopped in iteration {done + 1}: {error} (out of memory, or a kill?); "
+            f"the checkpoint of iteration {done} stays in {folder}; continue with: python "
+            f"ailrs.py --resume {folder}") from None
     except FloatingPointError as error:
         done = 0 if last["state"] is None else last["state"].iteration
         raise RuntimeError(
@@ -1976,7 +2315,7 @@ def run_training(config, folder, demos, state=None):
             f"{done} stays in {folder}; a smaller --step-size (now {config.step_size:g}), "
             f"--noise ({config.noise:g}) or --disc-lr ({config.disc_lr:g}) should train") from None
     save_policy(os.path.join(folder, "policy.npz"), policy, config, len(history))
-    return policy, history, len(history), ending
+    return policy, history, len(history), code
 
 
 def run_evaluation(config, folder, policy, demos, history, iteration):
@@ -2010,15 +2349,10 @@ def run_evaluation(config, folder, policy, demos, history, iteration):
 
 def experiment(run):
     """The whole of `python ailrs.py` for a checked Run: demonstrations, AILRS, BC, evaluation.
-    Returns the exit code: 0, or 130 / 143 when Ctrl-C / SIGTERM stopped training."""
+    Returns the exit code: 0, or 130 / 143 / 129 when Ctrl-C / SIGTERM / SIGHUP stopped
+    training."""
     from expert import Expert, record, save
     config, folder = run.config, run.folder
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as error:
-        raise OSError(error.errno, f"cannot create the run folder ({error.strerror})",
-                      folder) from None
-    _check_folder(folder, writable=True)
     _write_text(os.path.join(folder, "config.json"),
                 json.dumps(dataclasses.asdict(config), indent=2) + "\n")
     print(f"run folder {folder}")
@@ -2037,9 +2371,27 @@ def experiment(run):
                 _progress_text([] if run.state is None else run.state.history))
     if run.state is not None:
         print(f"resuming at iteration {run.state.iteration} of {config.iters}")
-    policy, history, iteration, ending = run_training(config, folder, demos, run.state)
+    policy, history, iteration, code = run_training(config, folder, demos, run.state)
     run_evaluation(config, folder, policy, demos, history, iteration)
-    return {"finished": 0, "interrupted": 130, "terminated": 143}[ending]
+    return code
+
+
+def make_run_folder(folder):
+    """Create a new run's folder (and its parents), or an OSError naming it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot create the run folder ({error.strerror})",
+                      folder) from None
+
+
+@contextlib.contextmanager
+def run_folder_lock(folder):
+    """Hold a run folder's lock (LOCK_FILE, see `file_lock`) for the block: one writer at a
+    time. The folder must exist and be writable (else ValueError or an OSError naming it)."""
+    _check_folder(folder, writable=True)
+    with file_lock(os.path.join(folder, LOCK_FILE), f"the run folder {folder}"):
+        yield
 
 
 def evaluate_run(folder):
@@ -2049,8 +2401,12 @@ def evaluate_run(folder):
     policy, _, iteration = _policy_for(folder, config)
     demos = _load_demos(os.path.join(folder, "demos.npz"), config)
     history = []
-    if os.path.isfile(os.path.join(folder, "state.npz")):
-        history = load_state(os.path.join(folder, "state.npz")).history[:iteration]
+    if os.path.isfile(os.path.join(folder, "state.npz")):   # it pins the demonstrations
+        state = load_state(os.path.join(folder, "state.npz"))
+        if state.config.get("demos_sha256") != demos_digest(demos):
+            raise ValueError(f"{folder}: demos.npz are not the demonstrations the run trained "
+                             "on (state.npz pins them by digest); BC would be fitted on others")
+        history = state.history[:iteration]
     _check_folder(folder, writable=True)
     run_evaluation(config, folder, policy, demos, history, iteration)
     return 0
@@ -2098,6 +2454,15 @@ def _config_docs():
     return docs
 
 
+def _path(text):
+    """An argparse type for a path: any text but an empty one (an unset $RUN, say), which would
+    otherwise mean "no path" and start a default training."""
+    import argparse
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path; give a file or folder name")
+    return text
+
+
 def _parser():
     from highway import OneLineParser, frames_per_second
     parser = OneLineParser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
@@ -2112,13 +2477,18 @@ def _parser():
                             metavar=field.name.upper(),
                             help=f"{docs[field.name]} (default {default}"
                             + ("" if words else f"; {_allowed(field.name)}") + ")")
-    parser.add_argument("--demos", metavar="PATH", help="reuse these demonstrations (.npz)")
-    parser.add_argument("--out", metavar="DIR", help="run folder (default runs/<time>-seed<seed>)")
-    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
-    parser.add_argument("--eval", metavar="DIR", help="re-evaluate the saved policy in DIR")
-    parser.add_argument("--watch", metavar="DIR", help="watch the saved policy in DIR drive")
-    parser.add_argument("--fps", type=frames_per_second, default=8.0,
-                        help="frames a second for --watch (0: no pause; else 0.1 to 1000)")
+    parser.add_argument("--demos", metavar="PATH", type=_path,
+                        help="reuse these demonstrations (.npz)")
+    parser.add_argument("--out", metavar="DIR", type=_path,
+                        help="run folder, new or empty (default runs/<time>-seed<seed>)")
+    parser.add_argument("--resume", metavar="DIR", type=_path, help="continue the run in DIR")
+    parser.add_argument("--eval", metavar="DIR", type=_path,
+                        help="re-evaluate the saved policy in DIR")
+    parser.add_argument("--watch", metavar="DIR", type=_path,
+                        help="watch the saved policy in DIR drive")
+    parser.add_argument("--fps", type=frames_per_second, default=None,
+                        help="frames a second for --watch (default 8; 0: no pause; else 0.1 to "
+                        "1000)")
     return parser
 
 
@@ -2127,21 +2497,31 @@ def _main(argv):
     args = parser.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
              if getattr(args, f.name) is not None}
-    modes = [m for m in ("resume", "eval", "watch") if getattr(args, m)]
+    modes = [m for m in ("resume", "eval", "watch") if getattr(args, m) is not None]
     try:
         if len(modes) > 1:
             raise ValueError(f"use one of --resume, --eval, --watch, not {len(modes)}")
-        if modes and (given or args.out) and not args.resume:
-            raise ValueError(f"--{modes[0]} uses the run's own settings; give no others")
-        if args.watch:
-            return watch(args.watch, args.fps)
-        if args.eval:
-            return evaluate_run(args.eval)
-        if args.resume:
-            run = plan_resume(args.resume, given, args.demos)
-        else:
-            run = plan_new_run(given, args.out, args.demos)
-        return experiment(run)
+        mode = modes[0] if modes else None
+        if mode in ("eval", "watch") and (given or args.out is not None
+                                          or args.demos is not None):
+            raise ValueError(f"--{mode} uses the run's own settings; give no others")
+        if mode == "resume" and args.out is not None:
+            raise ValueError("--resume continues the run in its own folder; give no --out")
+        if args.fps is not None and mode != "watch":
+            raise ValueError("--fps is for --watch alone")
+        if args.watch is not None:
+            return watch(args.watch, 8.0 if args.fps is None else args.fps)
+        if args.eval is not None:
+            with run_folder_lock(args.eval):      # results.json and the figures are rewritten
+                return evaluate_run(args.eval)
+        if args.resume is not None:
+            with run_folder_lock(args.resume):
+                return experiment(plan_resume(args.resume, given, args.demos))
+        run = plan_new_run(given, args.out, args.demos)
+        make_run_folder(run.folder)
+        with run_folder_lock(run.folder):
+            check_new_run_folder(run.folder)      # again, now that no one else may write it
+            return experiment(run)
     except ValueError as error:
         parser.exit(2, f"ailrs.py: error: {error}\n")
     except RuntimeError as error:   # training could not go on (see run_training)

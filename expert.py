@@ -50,9 +50,9 @@ import zipfile
 
 import numpy as np
 
-# The project's one atomic file write and its header-only .npz check live in ailrs.py's
-# plumbing (ailrs imports nothing of ours at load, so this makes no cycle).
-from ailrs import npz_headers, write_atomic
+# The project's one atomic file write, its file lock and its header-only .npz check live in
+# ailrs.py's plumbing (ailrs imports nothing of ours at load, so this makes no cycle).
+from ailrs import file_lock, npz_headers, write_atomic
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
                      RIGHT, SEED, SEED_MAX, Highway, OneLineParser, frames_per_second, number_in,
                      play, run_command_line)
@@ -257,7 +257,8 @@ def run_episodes(env, policy, seeds):
         if act_batch is not None:
             action = np.asarray(act_batch(obs), dtype=np.int64)
         else:
-            action = np.array([int(policy(o)) if r else 0 for o, r in zip(obs, running)])
+            # as the policy gives them: the highway refuses 3.9 or True, never truncates them
+            action = np.array([policy(o) if r else 0 for o, r in zip(obs, running)])
         observations.append(obs)
         actions.append(action)
         obs, reward, _, _, info = batch.step(action)
@@ -281,7 +282,7 @@ def run_episode(env, policy, seed):
     observations, actions, infos, rewards = [], [], [], []
     done = False
     while not done:
-        action = int(policy(obs))
+        action = policy(obs)          # checked by env.step: 3.9 is refused, not truncated
         observations.append(obs)
         actions.append(action)
         obs, reward, terminated, truncated, info = env.step(action)
@@ -436,8 +437,9 @@ def load(path, env=None):
             if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT:
                 raise ValueError(f"{path!r}: not a {DEMOS_FORMAT} file (format "
                                  f"{meta.get('format') if isinstance(meta, dict) else None!r})")
+            _check_meta(path, meta)
             lengths = _read_lengths(path, f, headers)
-            layout = meta.get("observation_layout", [])
+            layout = meta["observation_layout"]
             _check_declared_shapes(path, headers, int(lengths.sum()), len(lengths), len(layout))
             raw = {k: f[k] for k in required if k != "meta"}
     except json.JSONDecodeError:
@@ -457,17 +459,41 @@ def load(path, env=None):
     if actions.size and (actions.min() < 0 or actions.max() >= len(ACTION_NAMES)):
         raise ValueError(f"{path!r}: actions outside 0..{len(ACTION_NAMES) - 1}")
     if env is not None and obs.shape[1] != env.observation_space.shape[0]:
-        recorded = meta.get("env_config", {}).get("n_rays", obs.shape[1] - 6)
+        recorded = meta["env_config"].get("n_rays", obs.shape[1] - 6)
         wanted = env.config["n_rays"]
         raise ValueError(f"{path!r}: observations have {obs.shape[1]} values (recorded with "
                          f"n_rays={recorded}) but the env in use produces "
                          f"{env.observation_space.shape[0]} (n_rays={wanted}); record them "
                          f"with python expert.py --n-rays {wanted}, or use --n-rays {recorded}")
+    if env is not None:
+        recorded = meta["env_config"]
+        for key in SAME_MEANING:
+            if key in recorded and recorded[key] != env.config[key]:
+                raise ValueError(f"{path!r}: recorded on a highway with {key}={recorded[key]!r}; "
+                                 f"the env in use has {key}={env.config[key]!r}, so the states "
+                                 "and actions would not mean the same")
     return Demonstrations(
         observations=obs.astype(np.float32), actions=actions.astype(np.int64),
         lengths=lengths.astype(np.int64), seeds=raw["seeds"].astype(np.int64),
         collided=raw["collided"].astype(bool),
         metrics={k: raw[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta=meta)
+
+
+# The highway settings that change what an observation or an action means: demonstrations are
+# used only on a highway that agrees on them (episode length and traffic may differ).
+SAME_MEANING = ("n_rays", "lidar_range", "lanes", "lane_width", "physics_hz", "decision_hz",
+                "speed_min_kmh", "speed_max_kmh", "speed_step_kmh", "lane_change_seconds")
+
+
+def _check_meta(path, meta):
+    """The metadata fields `load` reads, of the types `record` writes (ValueError if not)."""
+    for key, kind, noun in (("env_config", dict, "a JSON object"),
+                            ("observation_layout", list, "a list of names"),
+                            ("action_names", list, "a list of names")):
+        value = meta.get(key)
+        if not isinstance(value, kind) or (kind is list and
+                                           not all(isinstance(v, str) for v in value)):
+            raise ValueError(f"{path!r}: metadata {key} must be {noun}; got {value!r:.60}")
 
 
 def _read_lengths(path, f, headers):
@@ -570,6 +596,9 @@ def main(argv=None):
         parser.error(f"--out {args.out!r} is a folder; give a file name such as demos.npz")
     if not args.out or args.out.endswith(os.sep):
         parser.error(f"--out {args.out!r} must name a file, such as demos.npz")
+    if os.path.lexists(args.out) and (os.path.islink(args.out) or not os.path.isfile(args.out)):
+        parser.error(f"--out {args.out!r} is not a regular file (a device, a link, ...), so it "
+                     "is not replaced; give a file name such as demos.npz")
     folder = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
         parser.error(f"cannot write --out {args.out!r}: folder {folder!r} is missing or "
@@ -584,8 +613,9 @@ def main(argv=None):
               f"overtakes {m['overtakes']:2d}  {'COLLISION' if m['collision'] else 'ok'}",
               flush=True)
 
-    demos = record(env, expert, args.episodes, args.seed, progress=progress)
-    save(args.out, demos)
+    with file_lock(args.out + ".lock", args.out):   # one writer at a time
+        demos = record(env, expert, args.episodes, args.seed, progress=progress)
+        save(args.out, demos)
     s = summarize(demos.metrics)
     print(f"saved {len(demos)} episodes, {len(demos.actions)} (state, action) pairs to "
           f"{args.out} in {time.perf_counter() - start:.1f} s: mean speed {s['speed'][0]:.1f} "

@@ -157,6 +157,7 @@ DEFAULTS = dict(
     traffic_behind=150.0,    # m, traffic window behind the ego (beyond the LIDAR range)
     traffic_ahead=250.0,     # m, traffic window ahead of the ego
 )
+MAX_LANES = 100   # more lanes than any highway has (a million would take the constructor hours)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -872,10 +873,12 @@ class HighwayBatch:
     def _validate_config(self):
         c = self.config
 
-        def whole(key, low):
+        def whole(key, low, high=None):
             value = c[key]
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{key} must be a whole number >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or \
+                    value < low or (high is not None and value > high):
+                allowed = f">= {low}" + ("" if high is None else f" and <= {high}")
+                raise ValueError(f"{key} must be a whole number {allowed}, got {value!r}")
 
         def positive(key):
             value = c[key]
@@ -883,7 +886,7 @@ class HighwayBatch:
                     and math.isfinite(value) and value > 0):
                 raise ValueError(f"{key} must be a finite number > 0, got {value!r}")
 
-        whole("lanes", 2)
+        whole("lanes", 2, MAX_LANES)
         whole("vehicles", 0)
         whole("physics_hz", 1)
         whole("decision_hz", 1)
@@ -1238,29 +1241,44 @@ def frames_per_second(text):
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt so that the same code cleans up."""
+    """SIGTERM, or SIGHUP (the terminal closed), raised like Ctrl-C's KeyboardInterrupt so that
+    the same code cleans up; `signum` says which."""
+
+    def __init__(self, signum=signal.SIGTERM):
+        super().__init__(int(signum))
+        self.signum = int(signum)
 
 
 def _raise_terminated(signum, frame):
-    raise Terminated()
+    raise Terminated(signum)
+
+
+# What a command line handles like SIGTERM (SIGHUP does not exist on Windows).
+_TERMINATING = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP")
+                     if hasattr(signal, name))
 
 
 def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
-    the file system: Ctrl-C exits with 130 and SIGTERM with 143, each with one line, and an
+    the file system: Ctrl-C exits with 130, SIGTERM with 143 and SIGHUP with 129, each with one
+    line; printing never fails on an output encoding without θ or ± (they print as "?"); an
     OSError (a path that is missing, read-only, a file where a folder should be, ...) exits
     with 1 and one line naming the path and what is wrong with it. A pymunk this file cannot
     run on exits with 1 and one line before anything starts (see `pymunk_problem`)."""
+    for stream in (sys.stdout, sys.stderr):   # any output encoding: "?" for what it lacks
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="replace")
     problem = pymunk_problem()
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)
         return 1
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    previous = {signum: signal.signal(signum, _raise_terminated) for signum in _TERMINATING}
     try:
         return main(argv)
-    except Terminated:
-        print(f"\n{prog}: terminated", file=sys.stderr)
-        return 143
+    except Terminated as stop:
+        how = "" if stop.signum == signal.SIGTERM else f" ({signal.Signals(stop.signum).name})"
+        print(f"\n{prog}: terminated{how}", file=sys.stderr)
+        return 128 + stop.signum
     except KeyboardInterrupt:
         print(f"\n{prog}: interrupted", file=sys.stderr)
         return 130
@@ -1268,7 +1286,8 @@ def run_command_line(prog, main, argv=None):
         print(f"{prog}: error: {describe_os_error(error)}", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def describe_os_error(error):
