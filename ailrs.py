@@ -697,9 +697,10 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
         noise: nu, the scale of the perturbations theta +- nu delta_i.
         seed: the one seed every random draw derives from (directions and env seeds).
         workers: processes that run the rollouts; 1 runs them in this process. Where the env
-            can step many episodes at once (it has batch_of(size), as the highway does), each
-            process runs its share in lockstep (`rollout_batch`). The result is bit-identical
-            for any number, batched or not.
+            can step many episodes at once (it has batch_of(size), as the highway does, or its
+            env.unwrapped has, under gymnasium's wrappers), each process runs its share in
+            lockstep (`rollout_batch`). The result is bit-identical for any number, batched or
+            not.
         disc_steps: gradient steps on the discriminator per iteration.
         disc_lr: the discriminator's gradient-descent step size. The curvature of its loss grows
             with the largest eigenvalue of the normalised states' second moment, so with many
@@ -979,14 +980,19 @@ def _init_worker(env):
 
 
 def _run_tasks(env, batches, tasks):
-    """Run rollout tasks (theta, mu, sigma, seed, max_steps) in `env`, batched if it can."""
+    """Run rollout tasks (theta, mu, sigma, seed, max_steps) in `env`, batched if it can.
+
+    batch_of is looked up on ``env.unwrapped`` where the env has one (gymnasium's wrappers, as
+    gymnasium.make adds them, do not pass it on): the batch then runs without the wrappers.
+    """
     if not tasks:
         return []
-    if not callable(getattr(env, "batch_of", None)):
+    batch_of = getattr(getattr(env, "unwrapped", env), "batch_of", None)
+    if not callable(batch_of):
         return [rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
                 for theta, mu, sigma, seed, max_steps in tasks]
     if len(tasks) not in batches:
-        batches[len(tasks)] = env.batch_of(len(tasks))
+        batches[len(tasks)] = batch_of(len(tasks))
     policies = [LinearPolicy(theta, mu, sigma) for theta, mu, sigma, _, _ in tasks]
     return rollout_batch(batches[len(tasks)], policies, seeds=[task[3] for task in tasks],
                          max_steps=tasks[0][4])

@@ -1090,6 +1090,150 @@ def _make_highway(render_mode, config):
 
 
 # ----------------------------------------------------------------------------------------------
+# PLUMBING: the highway in gymnasium's registry, where gymnasium is installed. Nothing above
+# needs gymnasium, and nothing imports it at load: its classes are made on first use.
+# ----------------------------------------------------------------------------------------------
+GYMNASIUM_ID = "ailrs/Highway-v0"
+
+
+def register_gymnasium():
+    """Register ``ailrs/Highway-v0`` in gymnasium's registry (a no-op if it is there), so that
+    ``gymnasium.make("ailrs/Highway-v0", n_rays=16, ...)`` makes a `gymnasium_env` and
+    ``gymnasium.make_vec("ailrs/Highway-v0", num_envs=B)`` a `gymnasium_vector_env`.
+
+    setup.cfg names this function as gymnasium's plugin entry point (``gymnasium.envs``), which
+    gymnasium 0.26 to 0.29 call on ``import gymnasium``; gymnasium 1.0 dropped plugins, so there
+    call it once yourself (``import highway; highway.register_gymnasium()``). The vector entry
+    point needs gymnasium's AutoresetMode (1.1 and later)."""
+    import gymnasium.vector
+    from gymnasium.envs.registration import register, registry   # loaded while plugins load
+    if GYMNASIUM_ID not in registry:
+        vector = "highway:gymnasium_vector_env" if hasattr(gymnasium.vector, "AutoresetMode") \
+            else None
+        register(GYMNASIUM_ID, entry_point="highway:gymnasium_env", vector_entry_point=vector)
+
+
+def gymnasium_env(render_mode=None, **config):
+    """`Highway` as a ``gymnasium.Env`` (the entry point of ``ailrs/Highway-v0``): gymnasium's
+    spaces, ``np_random`` the episode's generator, ``batch_of`` as the highway's (`ailrs.train`
+    finds it on ``env.unwrapped``). Every keyword of ``DEFAULTS`` can be given."""
+    return _gymnasium_classes()[0](render_mode=render_mode, **config)
+
+
+def gymnasium_vector_env(num_envs, render_mode=None, **config):
+    """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` highways stepped as one `HighwayBatch`
+    (the vector entry point of ``ailrs/Highway-v0``), with gymnasium's NEXT_STEP autoreset: the
+    step after an episode ends resets it (continuing its generator, as ``env.reset()`` does),
+    returning its first observation, reward 0, both flags False and the reset's info, and
+    ignoring its action. Step for step the same as ``gymnasium.vector.SyncVectorEnv`` of
+    `gymnasium_env`'s, at the batch's speed. ``reset(seed=s)`` seeds episode b with s + b."""
+    vector_class = _gymnasium_classes()[1]
+    if vector_class is None:
+        import gymnasium
+        raise RuntimeError(f"the highway's vector env needs gymnasium 1.1 or later (its "
+                           f"AutoresetMode); this is gymnasium {gymnasium.__version__}")
+    return vector_class(num_envs, render_mode=render_mode, **config)
+
+
+def _make_gymnasium_env(render_mode, config):
+    return gymnasium_env(render_mode, **config)
+
+
+@functools.cache
+def _gymnasium_classes():
+    """(the single env's class, the vector env's class), made on first use."""
+    import gymnasium
+    from gymnasium import spaces
+
+    def single_spaces(env):
+        return (spaces.Box(0.0, 1.0, env.observation_space.shape, np.float32),
+                spaces.Discrete(env.action_space.n))
+
+    class HighwayEnv(gymnasium.Env):
+        """`Highway` as a gymnasium.Env (see `gymnasium_env`)."""
+
+        metadata = {"render_modes": ["ansi"], "render_fps": DEFAULTS["decision_hz"]}
+
+        def __init__(self, render_mode=None, **config):
+            self.highway = Highway(render_mode=render_mode, **config)
+            self.render_mode, self.config = render_mode, self.highway.config
+            self.metadata = dict(self.metadata, render_fps=self.config["decision_hz"])
+            self.observation_space, self.action_space = single_spaces(self.highway)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            obs, info = self.highway.reset(seed=seed, options=options)
+            self._np_random = self.highway.np_random     # the generator the episode draws from
+            return obs, info
+
+        def step(self, action):
+            return self.highway.step(action)
+
+        def render(self):
+            return self.highway.render()
+
+        def batch_of(self, size):
+            return self.highway.batch_of(size)
+
+        def __reduce__(self):   # as Highway's: the configuration, not the episode
+            return (_make_gymnasium_env, (self.render_mode, self.config))
+
+    if not hasattr(gymnasium.vector, "AutoresetMode"):   # before gymnasium 1.1
+        return HighwayEnv, None
+
+    class HighwayVectorEnv(gymnasium.vector.VectorEnv):
+        """`HighwayBatch` as a gymnasium.vector.VectorEnv (see `gymnasium_vector_env`)."""
+
+        metadata = {"render_modes": ["ansi"], "render_fps": DEFAULTS["decision_hz"],
+                    "autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
+
+        def __init__(self, num_envs, render_mode=None, **config):
+            self.batch = HighwayBatch(num_envs, render_mode=render_mode, **config)
+            self.num_envs, self.render_mode = self.batch.size, render_mode
+            self.metadata = dict(self.metadata, render_fps=self.batch.config["decision_hz"])
+            self.single_observation_space, self.single_action_space = single_spaces(self.batch)
+            self.observation_space = gymnasium.vector.utils.batch_space(
+                self.single_observation_space, self.num_envs)
+            self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space,
+                                                                   self.num_envs)
+            self._autoreset = np.zeros(self.num_envs, dtype=bool)   # ended at the last step
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=int(seed) if isinstance(seed, (int, np.integer)) else None)
+            if seed is None or isinstance(seed, (int, np.integer)):
+                seeds = [None if seed is None else int(seed) + b for b in range(self.num_envs)]
+            else:
+                seeds = list(seed)
+            obs, info = self.batch.reset(seeds=seeds, options=options)
+            self._autoreset[:] = False
+            return obs, self._masked(info)
+
+        def step(self, actions):
+            n, resets = self.num_envs, np.flatnonzero(self._autoreset)
+            if len(resets) < n:      # the batch leaves the ended episodes, and their actions, be
+                obs, rewards, terminated, truncated, info = self.batch.step(actions)
+            else:
+                obs, info = np.empty((n,) + self.single_observation_space.shape, np.float32), {}
+                rewards, terminated, truncated = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+            for b in resets:
+                obs[b], reset_info = self.batch.reset_episode(int(b))
+                for key, value in reset_info.items():
+                    info.setdefault(key, np.empty(n, value.dtype))[b] = value[0]
+            self._autoreset = terminated | truncated
+            return obs, rewards, terminated, truncated, self._masked(info)
+
+        def render(self):
+            return tuple(self.batch.render(b) for b in range(self.num_envs))
+
+        def _masked(self, info):
+            """gymnasium's vector info: each key's (B,) array and a mask "_key", all True."""
+            masks = {f"_{key}": np.ones(self.num_envs, dtype=bool) for key in info}
+            return {**info, **masks}
+
+    return HighwayEnv, HighwayVectorEnv
+
+
+# ----------------------------------------------------------------------------------------------
 # The command line, and the helpers the other command lines share (expert.py, ailrs.py)
 # ----------------------------------------------------------------------------------------------
 def simple_policy(obs):
