@@ -1,0 +1,331 @@
+"""AILRS against GAIL on the same highway, the same demonstrations and the same env-step budgets.
+
+The paper's case for AILRS is that GAIL, with TRPO or PPO inside, "requires a large amount of
+data". This script measures it on the paper's task with the peer library a user would pick:
+imitation 1.0.1's `GAIL` (a PPO generator from stable-baselines3 2.2.1 and a `BasicRewardNet`,
+the hyperparameters of imitation's documented GAIL example, 8 envs), against `ailrs.train` with
+the experiment's settings (`ailrs.Config`: N = K = 32, alpha = 0.025, nu = 0.05).
+
+Both learn from the same 20 demonstration episodes, recorded here by our expert exactly as
+`python ailrs.py` records them (16 rays, 12 vehicles, 40 s; the digest printed is the one of the
+demos.npz ailrs.py trains on), and both are scored by `ailrs.evaluate` on its 20 held-out
+episodes after the same numbers of env steps. An env step is one decision step of one training
+episode, counted the same way for both: AILRS's 2N rollouts an iteration, GAIL's PPO rollouts
+(n_steps x 8 envs a round). Neither count includes the demonstrations or the evaluations. Each
+method is scored at the end of the iteration (AILRS) or round (GAIL) nearest each budget; the
+table prints the exact count. Wall and CPU seconds are those of training alone (evaluation
+excluded), one thread each (torch.set_num_threads(1); AILRS with workers=1).
+
+The peer's packages are never needed by the project; install them into a separate venv:
+
+    python3 -m venv /work/venv-peer && . /work/venv-peer/bin/activate
+    pip install torch==2.13.0 imitation==1.0.1 stable-baselines3==2.2.1 && pip install -e .
+    nice -n 10 python tests/peer_gail.py                       # 50k to 1M steps, seeds 0 and 1
+    python tests/peer_gail.py --budgets 20000 --seeds 0        # a smoke run, a few minutes
+
+Prints a line as each (method, seed, budget) is scored, then the table. The full run takes about
+an hour of CPU; `--jobs 2` runs two (method, seed) jobs at once, one a core.
+"""
+
+import argparse
+import multiprocessing
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # the project's modules
+
+import ailrs  # noqa: E402
+from expert import Expert, record  # noqa: E402
+from highway import HighwayBatch  # noqa: E402
+
+BUDGETS = (50_000, 100_000, 200_000, 500_000, 1_000_000)
+PEER = "pip install torch==2.13.0 imitation==1.0.1 stable-baselines3==2.2.1"
+
+# imitation's documented GAIL example (docs/algorithms/gail.rst of imitation 1.0.1), on 8 envs.
+N_ENVS = 8
+PPO_SETTINGS = dict(batch_size=64, ent_coef=0.0, learning_rate=0.0004, gamma=0.95, n_epochs=5)
+GAIL_SETTINGS = dict(demo_batch_size=1024, gen_replay_buffer_capacity=512,
+                     n_disc_updates_per_round=8)
+
+
+def demonstrations(config):
+    """The experiment's demonstrations, recorded as `ailrs.experiment` records them."""
+    env = ailrs.make_highway(config)
+    return record(env, Expert.for_env(env), config.demo_episodes, ailrs.DEMO_SEED_BASE)
+
+
+class Clock:
+    """Wall and CPU seconds of training, with the evaluations' share taken out."""
+
+    def __init__(self):
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+        self.paused_wall = self.paused_cpu = 0.0
+
+    def elapsed(self):
+        return (time.perf_counter() - self.wall - self.paused_wall,
+                time.process_time() - self.cpu - self.paused_cpu)
+
+    def evaluate(self, score):
+        """Run score() off the clock; returns its result."""
+        wall, cpu = time.perf_counter(), time.process_time()
+        result = score()
+        self.paused_wall += time.perf_counter() - wall
+        self.paused_cpu += time.process_time() - cpu
+        return result
+
+
+def score(env, policy, expert, config):
+    """Agreement and collisions per 100 episodes on `evaluate`'s held-out episodes."""
+    m = ailrs.evaluate(env, policy, expert, config.eval_episodes)
+    return float(np.mean(m["agreement"])), 100.0 * float(np.mean(m["collision"]))
+
+
+def row(method, seed, budget, steps, clock, scored):
+    wall, cpu = clock.elapsed()
+    agreement, collisions = scored
+    line = dict(method=method, seed=seed, budget=budget, steps=int(steps), agreement=agreement,
+                collisions=collisions, wall=wall, cpu=cpu)
+    print(f"{method} seed {seed}: {steps:,} env steps (budget {budget:,}): agreement "
+          f"{agreement:.2f}, collisions/100 {collisions:.0f}, {wall:.0f} s wall, {cpu:.0f} s CPU",
+          flush=True)
+    return line
+
+
+class _Done(Exception):
+    """Raised by the AILRS callback once the last budget is scored."""
+
+
+def run_ailrs(seed, budgets, demos, config):
+    """AILRS with the experiment's settings, scored at the iteration nearest each budget."""
+    env = ailrs.make_highway(config)
+    expert = Expert.for_env(env)
+    settings = ailrs.train_arguments(ailrs.Config(seed=seed), expert)
+    settings["iters"] = ailrs.LIMITS["iters"][2]     # stopped by the callback
+    per_iteration = 2 * settings["n_directions"]
+    todo, rows, last = sorted(budgets), [], {"steps": 0, "policy": None}
+    clock = Clock()
+
+    def callback(state, record):
+        steps = last["steps"] + int(round(record["episode_length_mean"] * per_iteration))
+        while todo and steps >= todo[0]:
+            budget = todo.pop(0)
+            nearer_before = (last["policy"] is not None
+                             and budget - last["steps"] < steps - budget)
+            policy, at = (last["policy"], last["steps"]) if nearer_before else (
+                state.policy(), steps)
+            rows.append(row("AILRS", seed, budget, at, clock,
+                            clock.evaluate(lambda: score(env, policy, expert, config))))
+        last["steps"], last["policy"] = steps, state.policy()
+        if not todo:
+            raise _Done()
+
+    try:
+        ailrs.train(ailrs.highway_maker(config), demos, workers=1, callback=callback, **settings)
+    except _Done:
+        pass
+    return rows
+
+
+def sb3_highway(num_envs, config):
+    """stable-baselines3's VecEnv over one `HighwayBatch`, with SB3's autoreset: an episode
+    that ends is reset at once (its generator continued) and its last observation goes to
+    info["terminal_observation"]. Episode b starts from seed (PPO's seed) + b."""
+    import gymnasium
+    from stable_baselines3.common.vec_env import VecEnv
+
+    class HighwayVecEnv(VecEnv):
+        def __init__(self):
+            self.batch = HighwayBatch(num_envs, **config)
+            n = self.batch.observation_space.shape[0]
+            super().__init__(num_envs, gymnasium.spaces.Box(0.0, 1.0, (n,), np.float32),
+                             gymnasium.spaces.Discrete(self.batch.action_space.n))
+            self._actions = None
+
+        def reset(self):
+            obs, _ = self.batch.reset(seeds=self._seeds)
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions):
+            self._actions = np.asarray(actions, dtype=np.int64).reshape(num_envs)
+
+        def step_wait(self):
+            obs, rewards, terminated, truncated, _ = self.batch.step(self._actions)
+            dones = terminated | truncated
+            infos = [{} for _ in range(num_envs)]
+            for b in np.flatnonzero(dones):
+                infos[b]["terminal_observation"] = obs[b].copy()
+                infos[b]["TimeLimit.truncated"] = bool(truncated[b] and not terminated[b])
+                obs[b], _ = self.batch.reset_episode(int(b))
+            return obs, rewards.astype(np.float32), dones, infos
+
+        def close(self):
+            pass
+
+        def get_attr(self, attr_name, indices=None):
+            return [getattr(self.batch, attr_name)] * len(self._get_indices(indices))
+
+        def set_attr(self, attr_name, value, indices=None):
+            raise AttributeError("the highway's VecEnv has no settable attributes")
+
+        def env_method(self, method_name, *args, indices=None, **kwargs):
+            raise AttributeError("the highway's VecEnv has no per-env methods")
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * len(self._get_indices(indices))
+
+    return HighwayVecEnv()
+
+
+def trajectories(demos, config):
+    """The demonstrations as imitation's Trajectories, each with its final observation (which
+    `Demonstrations` leaves out), found by replaying the episode's actions from its seed."""
+    from imitation.data.types import Trajectory
+    env = ailrs.make_highway(config)
+    out = []
+    for (obs, actions), seed in zip(demos.episodes(), demos.seeds):
+        replayed = [env.reset(seed=int(seed))[0]]
+        for action in actions:
+            replayed.append(env.step(int(action))[0])
+        replayed = np.array(replayed, dtype=np.float32)
+        if not np.array_equal(replayed[:-1], obs):
+            raise RuntimeError(f"replaying demonstration seed {seed} gave other observations")
+        out.append(Trajectory(obs=replayed, acts=np.asarray(actions), infos=None, terminal=True))
+    return out
+
+
+class _PPOPolicy:
+    """A trained PPO's greedy action, batched for `evaluate`."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def act_batch(self, observations):
+        return self.model.predict(np.asarray(observations, dtype=np.float32),
+                                  deterministic=True)[0]
+
+    def __call__(self, obs):
+        return int(self.act_batch(np.asarray(obs)[None])[0])
+
+
+def run_gail(seed, budgets, demos, config):
+    """imitation's GAIL (its documented example), scored after the round nearest each budget."""
+    import torch
+    from imitation.algorithms.adversarial.gail import GAIL
+    from imitation.rewards.reward_nets import BasicRewardNet
+    from imitation.util import logger as imitation_logger
+    from imitation.util.networks import RunningNorm
+    from stable_baselines3 import PPO
+    from stable_baselines3.ppo import MlpPolicy
+
+    torch.set_num_threads(1)
+    env = ailrs.make_highway(config)
+    expert = Expert.for_env(env)
+    demo_trajectories = trajectories(demos, config)
+    clock = Clock()
+    venv = sb3_highway(N_ENVS, ailrs.env_config(config))
+    learner = PPO(env=venv, policy=MlpPolicy, seed=seed, device="cpu", **PPO_SETTINGS)
+    reward_net = BasicRewardNet(observation_space=venv.observation_space,
+                                action_space=venv.action_space,
+                                normalize_input_layer=RunningNorm)
+    with tempfile.TemporaryDirectory() as folder:
+        gail = GAIL(demonstrations=demo_trajectories, venv=venv, gen_algo=learner,
+                    reward_net=reward_net, allow_variable_horizon=True,   # collisions end early
+                    custom_logger=imitation_logger.configure(folder, format_strs=[]),
+                    **GAIL_SETTINGS)
+        per_round = gail.gen_train_timesteps
+        at_round = {}                          # round -> the budgets scored after it
+        for budget in sorted(budgets):
+            at_round.setdefault(max(1, int(round(budget / per_round))), []).append(budget)
+        rows = []
+
+        def callback(r):                       # r = 0 after the first round
+            for budget in at_round.get(r + 1, []):
+                rows.append(row("GAIL", seed, budget, (r + 1) * per_round, clock,
+                                clock.evaluate(lambda: score(env, _PPOPolicy(learner), expert,
+                                                             config))))
+
+        gail.train(max(at_round) * per_round, callback=callback)
+    return rows
+
+
+def run_job(job):
+    method, seed, budgets, config, demos = job
+    return (run_ailrs if method == "AILRS" else run_gail)(seed, budgets, demos, config)
+
+
+def format_table(rows, budgets, seeds):
+    """The head-to-head as a markdown table: agreement (collisions per 100 episodes) for each
+    seed, at each budget, with the env steps each method was scored at; then CPU seconds per
+    million env steps."""
+    by = {(r["method"], r["seed"], r["budget"]): r for r in rows}
+    seed_text = " / ".join(f"seed {s}" for s in seeds)
+    lines = [f"| env steps (AILRS; GAIL) | AILRS {seed_text}: agreement (collisions/100) "
+             f"| GAIL {seed_text}: agreement (collisions/100) |", "| --- | --- | --- |"]
+    for budget in sorted(budgets):
+        cells, steps = [], []
+        for method in ("AILRS", "GAIL"):
+            got = [by.get((method, s, budget)) for s in seeds]
+            cells.append(" / ".join("—" if r is None else
+                                    f"{r['agreement']:.2f} ({r['collisions']:.0f})" for r in got))
+            counts = sorted({r["steps"] for r in got if r is not None})
+            steps.append("/".join(f"{c:,}" for c in counts) or "—")
+        lines.append(f"| {budget:,} ({steps[0]}; {steps[1]}) | {cells[0]} | {cells[1]} |")
+    lines.append("")
+    for method in ("AILRS", "GAIL"):
+        for s in seeds:
+            done = [r for r in rows if r["method"] == method and r["seed"] == s]
+            if done:
+                last = max(done, key=lambda r: r["steps"])
+                lines.append(f"{method} seed {s}: {last['wall']:.0f} s wall, {last['cpu']:.0f} s "
+                             f"CPU for {last['steps']:,} env steps ({1e6 * last['cpu'] / last['steps']:.0f}"
+                             f" CPU s per million)")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--budgets", type=int, nargs="+", default=list(BUDGETS),
+                        help="env-step budgets to score at (default: 50k to 1M)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--methods", nargs="+", choices=["AILRS", "GAIL"],
+                        default=["AILRS", "GAIL"])
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="(method, seed) jobs run at once, each in its own process")
+    args = parser.parse_args(argv)
+    if min(args.budgets) < 1 or min(args.seeds) < 0 or args.jobs < 1:
+        parser.exit(2, "peer_gail.py: error: budgets and --jobs must be >= 1, seeds >= 0\n")
+    if "GAIL" in args.methods:
+        try:
+            import imitation  # noqa: F401
+            import stable_baselines3  # noqa: F401
+            import torch  # noqa: F401
+        except ImportError as error:
+            parser.exit(2, f"peer_gail.py: error: GAIL needs the peer's packages ({error.name} "
+                           f"is missing): {PEER} (in a separate venv; see the docstring)\n")
+    config = ailrs.Config()
+    demos = demonstrations(config)
+    print(f"demonstrations: {len(demos)} expert episodes, {len(demos.actions)} pairs, sha256 "
+          f"{ailrs.demos_digest(demos)[:16]}; {config.n_rays} rays, {config.vehicles} vehicles, "
+          f"{config.episode_seconds:g} s; scored on {config.eval_episodes} held-out episodes",
+          flush=True)
+    jobs = [(method, seed, args.budgets, config, demos)
+            for method in sorted(args.methods, reverse=True) for seed in args.seeds]  # GAIL first
+    started = time.perf_counter()
+    if args.jobs == 1:
+        results = [run_job(job) for job in jobs]
+    else:
+        with multiprocessing.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) as pool:
+            results = pool.map(run_job, jobs, chunksize=1)
+    rows = [r for result in results for r in result]
+    print(f"\nAILRS against GAIL ({time.perf_counter() - started:.0f} s in all)\n")
+    print(format_table(rows, args.budgets, args.seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
