@@ -8,6 +8,9 @@
     python tests/bench.py --dagger               # what agreement the linear policy class can reach
     python tests/bench.py --signals 300          # Ctrl-C at random moments of training with 2
                                                  # workers: how many stops hang (slow)
+    python tests/bench.py --gymnasium            # ailrs/Highway-v0's vector env against
+                                                 # gymnasium's SyncVectorEnv (and highway-env's
+                                                 # highway-fast-v0 where it is installed)
 
 Each speed is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process; a batch counts the steps of all
@@ -250,6 +253,53 @@ def signals(trials, mode, seed=0, patience=30.0):
           f"{np.percentile(stops, 99):.3f} s, max {stops.max():.3f} s", flush=True)
 
 
+def vector_steps_per_second(env, steps, seed=0, repeats=3):
+    """Best of ``repeats`` runs: env steps per second of a gymnasium VectorEnv with random
+    actions, counting num_envs steps a call to step (autoreset steps included)."""
+    best = 0.0
+    for r in range(repeats):
+        env.reset(seed=seed + r)
+        env.action_space.seed(seed + r)
+        calls, start = max(steps // env.num_envs, 1), time.perf_counter()
+        for _ in range(calls):
+            env.step(env.action_space.sample())
+        best = max(best, calls * env.num_envs / (time.perf_counter() - start))
+    return best
+
+
+def gymnasium_speeds(steps, sizes=(8, 32)):
+    """ailrs/Highway-v0's vector env against SyncVectorEnv of single envs (the experiment's
+    highway: 16 rays, 12 vehicles, 40 s), and highway-env's highway-fast-v0 if installed."""
+    try:
+        import gymnasium
+    except ImportError:
+        raise SystemExit("tests/bench.py: --gymnasium needs gymnasium: pip install gymnasium")
+    import highway
+    highway.register_gymnasium()
+    config = dict(n_rays=16, vehicles=12, episode_seconds=40.0)
+    print(f"{'gymnasium ' + gymnasium.__version__ + ', env steps per second, one process':55s} "
+          f"{'vector env':>11s} {'SyncVectorEnv':>14s}")
+    for size in sizes:
+        ours = gymnasium.make_vec(highway.GYMNASIUM_ID, num_envs=size,
+                                  vectorization_mode="vector_entry_point", **config)
+        sync = gymnasium.make_vec(highway.GYMNASIUM_ID, num_envs=size, vectorization_mode="sync",
+                                  **config)
+        a, b = vector_steps_per_second(ours, steps), vector_steps_per_second(sync, steps)
+        name = f"ailrs/Highway-v0, {size} envs"
+        print(f"{name:55s} {a:11.0f} {b:14.0f}  ({a / b:.1f}x)")
+    try:
+        import highway_env  # noqa: F401  (registers highway-fast-v0)
+    except ImportError:
+        print("highway-env is not installed (pip install highway-env): highway-fast-v0 skipped")
+        return
+    gymnasium.register_envs(highway_env)
+    for size in sizes[:1]:
+        fast = gymnasium.make_vec("highway-fast-v0", num_envs=size, vectorization_mode="sync")
+        speed = vector_steps_per_second(fast, max(steps // 10, size), repeats=1)
+        name = f"highway-env's highway-fast-v0, {size} envs (its own defaults)"
+        print(f"{name:55s} {'':>11s} {speed:14.0f}")
+
+
 def _line_reader(stream):
     """A queue of a text stream's lines (without newline), filled by a daemon thread."""
     import queue
@@ -280,6 +330,8 @@ def main(argv=None):
     parser.add_argument("--signals-modes", nargs="+", choices=["deferred", "plain"],
                         default=["deferred", "plain"], help="which ways --signals measures")
     parser.add_argument("--signals-child", choices=["deferred", "plain"], help=argparse.SUPPRESS)
+    parser.add_argument("--gymnasium", action="store_true",
+                        help="ailrs/Highway-v0's vector env against SyncVectorEnv (needs gymnasium)")
     args = parser.parse_args(argv)
     if args.signals_child:
         _signals_child(args.signals_child)
@@ -291,6 +343,9 @@ def main(argv=None):
         return 0
     if args.dagger:
         dagger()
+        return 0
+    if args.gymnasium:
+        gymnasium_speeds(1000 if args.quick else args.steps)
         return 0
     if args.sweep:
         if args.iters < 1 or min(args.seeds) < 0 or args.processes < 1:
