@@ -23,12 +23,16 @@ The peer's packages are never needed by the project; install them into a separat
     nice -n 10 python tests/peer_gail.py                       # 50k to 1M steps, seeds 0 and 1
     python tests/peer_gail.py --budgets 20000 --seeds 0        # a smoke run, a few minutes
 
-Prints a line as each (method, seed, budget) is scored, then the table. The full run takes about
-an hour of CPU; `--jobs 2` runs two (method, seed) jobs at once, one a core.
+Prints a line as each (method, seed, budget) is scored, and appends it to --results; then the
+table. Stopped (Ctrl-C, SIGTERM), it prints the table of the budgets it reached; `--table FILE`
+prints it again. The full run takes about an hour of CPU; `--jobs 4` runs the four (method,
+seed) jobs at once, each in its own process.
 """
 
 import argparse
+import json
 import multiprocessing
+import os
 import sys
 import tempfile
 import time
@@ -40,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # the project'
 
 import ailrs  # noqa: E402
 from expert import Expert, record  # noqa: E402
-from highway import HighwayBatch  # noqa: E402
+from highway import HighwayBatch, Terminated, run_command_line  # noqa: E402
 
 BUDGETS = (50_000, 100_000, 200_000, 500_000, 1_000_000)
 PEER = "pip install torch==2.13.0 imitation==1.0.1 stable-baselines3==2.2.1"
@@ -84,14 +88,21 @@ def score(env, policy, expert, config):
     return float(np.mean(m["agreement"])), 100.0 * float(np.mean(m["collision"]))
 
 
-def row(method, seed, budget, steps, clock, scored):
-    wall, cpu = clock.elapsed()
-    agreement, collisions = scored
+def row(method, seed, budget, steps, elapsed, scored, results):
+    """A scored row: printed, and appended to the `results` file as one JSON line (one write,
+    so the jobs' lines never mix), where the table is read from, even after an interruption.
+    `elapsed` is (wall, CPU) seconds of training up to `steps`."""
+    (wall, cpu), (agreement, collisions) = elapsed, scored
     line = dict(method=method, seed=seed, budget=budget, steps=int(steps), agreement=agreement,
                 collisions=collisions, wall=wall, cpu=cpu)
     print(f"{method} seed {seed}: {steps:,} env steps (budget {budget:,}): agreement "
           f"{agreement:.2f}, collisions/100 {collisions:.0f}, {wall:.0f} s wall, {cpu:.0f} s CPU",
           flush=True)
+    fd = os.open(results, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, (json.dumps(line) + "\n").encode())
+    finally:
+        os.close(fd)
     return line
 
 
@@ -99,27 +110,28 @@ class _Done(Exception):
     """Raised by the AILRS callback once the last budget is scored."""
 
 
-def run_ailrs(seed, budgets, demos, config):
+def run_ailrs(seed, budgets, demos, config, results):
     """AILRS with the experiment's settings, scored at the iteration nearest each budget."""
     env = ailrs.make_highway(config)
     expert = Expert.for_env(env)
     settings = ailrs.train_arguments(ailrs.Config(seed=seed), expert)
     settings["iters"] = ailrs.LIMITS["iters"][2]     # stopped by the callback
     per_iteration = 2 * settings["n_directions"]
-    todo, rows, last = sorted(budgets), [], {"steps": 0, "policy": None}
+    todo, rows, last = sorted(budgets), [], {"steps": 0, "policy": None, "elapsed": None}
     clock = Clock()
 
     def callback(state, record):
         steps = last["steps"] + int(round(record["episode_length_mean"] * per_iteration))
+        elapsed = clock.elapsed()
         while todo and steps >= todo[0]:
             budget = todo.pop(0)
             nearer_before = (last["policy"] is not None
                              and budget - last["steps"] < steps - budget)
-            policy, at = (last["policy"], last["steps"]) if nearer_before else (
-                state.policy(), steps)
-            rows.append(row("AILRS", seed, budget, at, clock,
-                            clock.evaluate(lambda: score(env, policy, expert, config))))
-        last["steps"], last["policy"] = steps, state.policy()
+            policy, at, took = ((last["policy"], last["steps"], last["elapsed"]) if nearer_before
+                                else (state.policy(), steps, elapsed))
+            rows.append(row("AILRS", seed, budget, at, took,
+                            clock.evaluate(lambda: score(env, policy, expert, config)), results))
+        last.update(steps=steps, policy=state.policy(), elapsed=elapsed)
         if not todo:
             raise _Done()
 
@@ -212,7 +224,7 @@ class _PPOPolicy:
         return int(self.act_batch(np.asarray(obs)[None])[0])
 
 
-def run_gail(seed, budgets, demos, config):
+def run_gail(seed, budgets, demos, config, results):
     """imitation's GAIL (its documented example), scored after the round nearest each budget."""
     import torch
     from imitation.algorithms.adversarial.gail import GAIL
@@ -245,17 +257,25 @@ def run_gail(seed, budgets, demos, config):
 
         def callback(r):                       # r = 0 after the first round
             for budget in at_round.get(r + 1, []):
-                rows.append(row("GAIL", seed, budget, (r + 1) * per_round, clock,
+                rows.append(row("GAIL", seed, budget, (r + 1) * per_round, clock.elapsed(),
                                 clock.evaluate(lambda: score(env, _PPOPolicy(learner), expert,
-                                                             config))))
+                                                             config)), results))
 
         gail.train(max(at_round) * per_round, callback=callback)
     return rows
 
 
 def run_job(job):
-    method, seed, budgets, config, demos = job
-    return (run_ailrs if method == "AILRS" else run_gail)(seed, budgets, demos, config)
+    method, seed, budgets, config, demos, results = job
+    return (run_ailrs if method == "AILRS" else run_gail)(seed, budgets, demos, config, results)
+
+
+def read_results(path):
+    """The rows a run has written to its results file so far."""
+    if not os.path.exists(path):
+        return []
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
 
 
 def format_table(rows, budgets, seeds):
@@ -272,8 +292,7 @@ def format_table(rows, budgets, seeds):
             got = [by.get((method, s, budget)) for s in seeds]
             cells.append(" / ".join("—" if r is None else
                                     f"{r['agreement']:.2f} ({r['collisions']:.0f})" for r in got))
-            counts = sorted({r["steps"] for r in got if r is not None})
-            steps.append("/".join(f"{c:,}" for c in counts) or "—")
+            steps.append("/".join("—" if r is None else f"{r['steps']:,}" for r in got))
         lines.append(f"| {budget:,} ({steps[0]}; {steps[1]}) | {cells[0]} | {cells[1]} |")
     lines.append("")
     for method in ("AILRS", "GAIL"):
@@ -296,9 +315,19 @@ def main(argv=None):
                         default=["AILRS", "GAIL"])
     parser.add_argument("--jobs", type=int, default=1,
                         help="(method, seed) jobs run at once, each in its own process")
+    parser.add_argument("--results", default="peer_gail.jsonl",
+                        help="file the scored rows are appended to (default peer_gail.jsonl; "
+                             "emptied first)")
+    parser.add_argument("--table", metavar="RESULTS",
+                        help="only print the table of a results file a run wrote")
     args = parser.parse_args(argv)
     if min(args.budgets) < 1 or min(args.seeds) < 0 or args.jobs < 1:
         parser.exit(2, "peer_gail.py: error: budgets and --jobs must be >= 1, seeds >= 0\n")
+    if args.table:
+        rows = read_results(args.table)
+        print(format_table(rows, sorted({r["budget"] for r in rows}),
+                           sorted({r["seed"] for r in rows})))
+        return 0
     if "GAIL" in args.methods:
         try:
             import imitation  # noqa: F401
@@ -313,19 +342,24 @@ def main(argv=None):
           f"{ailrs.demos_digest(demos)[:16]}; {config.n_rays} rays, {config.vehicles} vehicles, "
           f"{config.episode_seconds:g} s; scored on {config.eval_episodes} held-out episodes",
           flush=True)
-    jobs = [(method, seed, args.budgets, config, demos)
+    open(args.results, "w").close()
+    jobs = [(method, seed, args.budgets, config, demos, args.results)
             for method in sorted(args.methods, reverse=True) for seed in args.seeds]  # GAIL first
-    started = time.perf_counter()
-    if args.jobs == 1:
-        results = [run_job(job) for job in jobs]
-    else:
-        with multiprocessing.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) as pool:
-            results = pool.map(run_job, jobs, chunksize=1)
-    rows = [r for result in results for r in result]
-    print(f"\nAILRS against GAIL ({time.perf_counter() - started:.0f} s in all)\n")
-    print(format_table(rows, args.budgets, args.seeds))
-    return 0
+    started, ending = time.perf_counter(), 0
+    try:
+        if args.jobs == 1:
+            for job in jobs:
+                run_job(job)
+        else:
+            with multiprocessing.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) as pool:
+                pool.map(run_job, jobs, chunksize=1)
+    except KeyboardInterrupt as stop:        # Ctrl-C, or SIGTERM (see run_command_line)
+        ending = 143 if isinstance(stop, Terminated) else 130
+    print(f"\nAILRS against GAIL ({time.perf_counter() - started:.0f} s in all"
+          + ("" if not ending else "; stopped: budgets not reached are —") + ")\n")
+    print(format_table(read_results(args.results), args.budgets, args.seeds))
+    return ending
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_command_line("peer_gail.py", main))
