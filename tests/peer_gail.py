@@ -3,8 +3,11 @@
 The paper's case for AILRS is that GAIL, with TRPO or PPO inside, "requires a large amount of
 data". This script measures it on the paper's task with the peer library a user would pick:
 imitation 1.0.1's `GAIL` (a PPO generator from stable-baselines3 2.2.1 and a `BasicRewardNet`,
-the hyperparameters of imitation's documented GAIL example, 8 envs), against `ailrs.train` with
-the experiment's settings (`ailrs.Config`: N = K = 32, alpha = 0.025, nu = 0.05).
+the hyperparameters of imitation's documented GAIL example, 8 envs stepped as one `HighwayBatch`
+through an SB3 VecEnv, `sb3_highway`: imitation 1.0.1 needs gymnasium 0.29, older than the
+vector env of ailrs/Highway-v0), against `ailrs.train` with the experiment's settings
+(`ailrs.Config`: N = K = 32, alpha = 0.025, nu = 0.05). Training episodes start from seeds below
+2**31 for both (GAIL's from PPO's seed + b), apart from the demonstrations' and evaluation's.
 
 Both learn from the same 20 demonstration episodes, recorded here by our expert exactly as
 `python ailrs.py` records them (16 rays, 12 vehicles, 40 s; the digest printed is the one of the
@@ -18,15 +21,16 @@ excluded), one thread each (torch.set_num_threads(1); AILRS with workers=1).
 
 The peer's packages are never needed by the project; install them into a separate venv:
 
-    python3 -m venv /work/venv-peer && . /work/venv-peer/bin/activate
+    python3 -m venv ../venv-peer && . ../venv-peer/bin/activate
     pip install torch==2.13.0 imitation==1.0.1 stable-baselines3==2.2.1 && pip install -e .
     nice -n 10 python tests/peer_gail.py                       # 50k to 1M steps, seeds 0 and 1
     python tests/peer_gail.py --budgets 20000 --seeds 0        # a smoke run, a few minutes
 
 Prints a line as each (method, seed, budget) is scored, and appends it to --results; then the
 table. Stopped (Ctrl-C, SIGTERM), it prints the table of the budgets it reached; `--table FILE`
-prints it again. The full run takes about an hour of CPU; `--jobs 4` runs the four (method,
-seed) jobs at once, each in its own process.
+prints it again. The full run takes over an hour of CPU (GAIL about 1,900 s a million env steps
+and seed, AILRS about 250 s); `--jobs 4` runs the four (method, seed) jobs at once, each in its
+own process.
 """
 
 import argparse
