@@ -180,3 +180,11 @@ def test_import_gymnasium_registers_the_highway_through_the_plugin():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "(22,)"
+
+
+def test_the_gymnasium_env_pickles_as_its_configuration():
+    import pickle
+    env = gymnasium.make(GYMNASIUM_ID, render_mode="ansi", **SMALL).unwrapped
+    copy = pickle.loads(pickle.dumps(env))
+    assert type(copy) is type(env) and copy.config == env.config and copy.render_mode == "ansi"
+    assert np.array_equal(copy.reset(seed=3)[0], env.reset(seed=3)[0])
