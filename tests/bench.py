@@ -100,7 +100,7 @@ def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):
 # reports.
 VALIDATION_SEED_BASE = 2**31 + 3 * 10**6
 
-# The settings that issue #10's sweeps compared (the README has the figures). Three more were
+# The settings that the sweeps compared (the README has the figures). Three more were
 # measured with options since removed for not helping (quadratic discriminator features, a
 # perturbation scale relative to ||theta||, 40-step training rollouts): see the README.
 SWEEPS = {
