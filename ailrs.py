@@ -15,8 +15,10 @@ The file reads top to bottom in two parts:
    least-squares `Discriminator`, and `ars_update`. Read it next to the paper.
 2. Below a banner, the **plumbing**: `train` (argument checks, resume, worker processes), the
    saved training state, the experiment on the highway (demonstrations, the BC baseline,
-   evaluation, the comparison, figures) and the command line, `python ailrs.py`. Only the
-   experiment imports `highway` and `expert`, and only where it needs them.
+   evaluation, the comparison, figures) and the command line, `python ailrs.py`. `import
+   ailrs` and `train` need numpy alone; the saved state, the experiment and the command line
+   import `expert` (the expert and the project's file helpers) and `highway` where they need
+   them. Imports go one way: ailrs -> expert -> highway -> lidar.
 
 Every departure from the paper is marked where it happens, by a comment that opens with the
 words "Departure from the paper", and listed in the README. Every random draw comes from one
@@ -486,7 +488,6 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
 import contextlib      # noqa: E402  (the plumbing's imports live with the plumbing)
 import errno           # noqa: E402
 import functools       # noqa: E402
-import glob            # noqa: E402
 import hashlib         # noqa: E402
 import json            # noqa: E402
 import multiprocessing  # noqa: E402
@@ -494,9 +495,7 @@ import multiprocessing.connection  # noqa: E402
 import os              # noqa: E402
 import pickle          # noqa: E402
 import signal          # noqa: E402
-import stat            # noqa: E402
 import sys             # noqa: E402
-import tempfile        # noqa: E402
 import threading       # noqa: E402
 import time            # noqa: E402
 import zipfile         # noqa: E402
@@ -1300,149 +1299,13 @@ class TrainState:
         return LinearPolicy(self.theta, *mu_sigma(self.stat))
 
 
-def write_atomic(path, write):
-    """Write a file atomically: ``write(f)`` fills a temporary file beside ``path`` (binary
-    mode), which is synced and renamed over ``path``, so ``path`` always holds either the old
-    file or the complete new one, even if the process dies while writing.
-
-    ``path`` must be absent or a regular file: a folder, a device such as /dev/null, a pipe or
-    a symbolic link is never replaced (OSError). The file gets the mode open() would give it
-    (0666 less the umask), not mkstemp's 0600. Temporary files that a dead process left behind
-    for the same ``path`` are removed first (a live process's are its own: the temporary
-    file's name holds its pid). An OSError while writing (a full disk, say) names ``path``.
-    """
-    path = os.fspath(path)
-    folder, name = os.path.split(os.path.abspath(path))
-    if os.path.lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode):
-        raise OSError(errno.EEXIST, "is not a regular file (a folder, a device, a link, ...); "
-                      "it is not replaced", path)
-    prefix = f".{name[:100]}.tmp-"   # short enough for any name the file system allows
-    for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(prefix) + "*")):
-        owner = os.path.basename(stale)[len(prefix):].split("-")[0]
-        if owner.isdigit() and _process_exists(int(owner)):
-            continue
-        try:
-            os.unlink(stale)
-        except FileNotFoundError:
-            pass
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{prefix}{os.getpid()}-")
-    try:
-        mask = os.umask(0o022)   # read the umask (only by setting it), then restore it
-        os.umask(mask)
-        os.fchmod(fd, 0o666 & ~mask)
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as error:
-        _unlink_if_there(tmp)
-        raise OSError(error.errno, f"cannot write it ({error.strerror or error})",
-                      path) from None
-    except BaseException:
-        _unlink_if_there(tmp)
-        raise
-
-
-def _unlink_if_there(path):
-    try:
-        os.unlink(path)
-    except FileNotFoundError:
-        pass
-
-
-def _process_exists(pid):
-    """Whether a process with this pid exists (on this machine)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:     # another user's
-        return True
-    return True
-
-
-@contextlib.contextmanager
-def file_lock(path, what):
-    """Hold the lock file ``path`` for the block, or raise an OSError naming the process that
-    holds it: one writer at a time for ``what`` (a run folder, a demonstrations file).
-
-    The lock is the operating system's (fcntl.flock on the open lock file), so it dies with its
-    process: a lock file a killed process left is stale, and is taken over. The file holds the
-    owner's pid and command line, for the message. Removed as the block ends. Where fcntl is
-    missing (Windows), the block runs unlocked.
-    """
-    try:
-        import fcntl
-    except ImportError:
-        yield
-        return
-    while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            with os.fdopen(fd, "rb") as f:
-                owner = f.read(200).decode("utf-8", "replace").strip() or "another process"
-            raise OSError(errno.EBUSY, f"{what} is being written by process {owner}; wait "
-                          "for it to end, or stop it", path) from None
-        try:
-            same = os.path.samestat(os.fstat(fd), os.stat(path))
-        except FileNotFoundError:   # its owner removed it meanwhile: lock the new one
-            same = False
-        if same:
-            break
-        os.close(fd)
-    try:
-        os.ftruncate(fd, 0)
-        program = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
-        os.write(fd, f"{os.getpid()} ({program})\n".encode("utf-8", "replace"))
-        yield
-    finally:
-        _unlink_if_there(path)
-        os.close(fd)
-
-
-def npz_headers(path, max_bytes):
-    """{name: (shape, dtype)} of every array in a .npz file, read from the .npy headers alone.
-
-    No array data is read, so a hostile file costs milliseconds, not its inflated size. Refused
-    with ValueError: a member that is not a .npy array, an object array (it would need pickle),
-    a header that disagrees with the size stored in the zip, or arrays that would take more
-    than ``max_bytes`` together.
-    """
-    headers, total = {}, 0
-    with zipfile.ZipFile(path) as archive:
-        for info in archive.infolist():
-            name = info.filename[:-4] if info.filename.endswith(".npy") else None
-            if name is None:
-                raise ValueError(f"member {info.filename!r} is not a .npy array")
-            with archive.open(info) as f:
-                version = np.lib.format.read_magic(f)
-                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                        else np.lib.format.read_array_header_2_0)
-                shape, _, dtype = read(f)
-                header_bytes = f.tell()
-            if dtype.hasobject:
-                raise ValueError(f"array {name!r} holds Python objects (it would need pickle)")
-            size = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
-            if info.file_size != header_bytes + size:
-                raise ValueError(f"array {name!r} declares {shape} {dtype} ({size} bytes) but "
-                                 f"stores {info.file_size - header_bytes}")
-            total += size
-            if total > max_bytes:
-                raise ValueError(f"the arrays would take more than {max_bytes} bytes")
-            headers[name] = (tuple(shape), dtype)
-    return headers
-
-
 def _json_array(value):
     """A JSON text as a uint8 array (np.savez stores it without pickle)."""
     return np.frombuffer(json.dumps(value, allow_nan=False).encode("utf-8"), dtype=np.uint8)
 
 
 def save_state(path, state):
-    """Write a TrainState to one .npz file, atomically (see `write_atomic`).
+    """Write a TrainState to one .npz file, atomically (see `expert.write_atomic`).
 
     Only plain numeric arrays are stored (the generator state, the history and the config as
     JSON text in uint8 arrays), so loading needs no pickle.
@@ -1465,6 +1328,7 @@ def save_state(path, state):
         "history": _json_array(state.history),
         "config": _json_array(state.config),
     }
+    from expert import write_atomic   # the project's file helpers (imports go one way)
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
@@ -1501,6 +1365,7 @@ def load_state(path):
     keys = ("format", "iteration", "theta", "stat_count", "stat_mean", "stat_m2",
             "disc_weights", "disc_bias", "disc_l2", "rng_state", "history", "config")
     try:
+        from expert import npz_headers
         npz_headers(path, MAX_STATE_BYTES)   # sizes and dtypes first, before any data is read
         with np.load(path, allow_pickle=False) as data:
             missing = [key for key in keys if key not in data.files]
@@ -2005,7 +1870,7 @@ MAX_POLICY_BYTES = 2**26
 
 # Everything a run folder may hold: `--out` takes a folder that is new, empty, or holds these
 # alone (with a config.json of ours), and never a folder with anything else in it. While a
-# process writes a run folder it holds its LOCK_FILE (see `file_lock`).
+# process writes a run folder it holds its LOCK_FILE (see `expert.file_lock`).
 LOCK_FILE = "run.lock"
 RUN_FILES = ("config.json", "demos.npz", "progress.csv", "state.npz", "policy.npz",
              "results.json", "lane_changes.png", "lane_change_reward.png",
@@ -2013,12 +1878,14 @@ RUN_FILES = ("config.json", "demos.npz", "progress.csv", "state.npz", "policy.np
 
 
 def _write_text(path, text):
+    from expert import write_atomic
     write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
 def save_policy(path, policy, config, iteration):
     """policy.npz: theta, mu, sigma, the iteration theta is from and the run's config (JSON)."""
     config_text = _json_array(dataclasses.asdict(config))
+    from expert import write_atomic
     write_atomic(path, lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
                                           sigma=policy.sigma, config=config_text,
                                           iteration=np.array(iteration, dtype=np.int64)))
@@ -2029,6 +1896,7 @@ def load_policy(path):
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such policy file")
     try:
+        from expert import npz_headers
         headers = npz_headers(path, MAX_POLICY_BYTES)
         missing = [k for k in ("theta", "mu", "sigma", "config", "iteration") if k not in headers]
         if missing:
@@ -2396,6 +2264,7 @@ def run_folder_lock(folder):
     """Hold a run folder's lock (LOCK_FILE, see `file_lock`) for the block: one writer at a
     time. The folder must exist and be writable (else ValueError or an OSError naming it)."""
     _check_folder(folder, writable=True)
+    from expert import file_lock
     with file_lock(os.path.join(folder, LOCK_FILE), f"the run folder {folder}"):
         yield
 

@@ -40,19 +40,22 @@ atomically, checked by a SHA-256 digest and loaded with ``allow_pickle=False``.
     python expert.py --compare 50                     # expert vs keep-lane vs random table
 """
 
+import contextlib
 import dataclasses
+import errno
+import glob
 import hashlib
 import json
 import math
 import os
+import stat
+import sys
+import tempfile
 import time
 import zipfile
 
 import numpy as np
 
-# The project's one atomic file write, its file lock and its header-only .npz check live in
-# ailrs.py's plumbing (ailrs imports nothing of ours at load, so this makes no cycle).
-from ailrs import file_lock, npz_headers, write_atomic
 from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT, OBSERVATION_EXTRAS,
                      RIGHT, SEED, SEED_MAX, Highway, OneLineParser, frames_per_second, number_in,
                      play, run_command_line)
@@ -294,6 +297,149 @@ def run_episode(env, policy, seed):
 
 
 # ----------------------------------------------------------------------------------------------
+# Files: the project's one atomic write, its file lock and its header-only .npz check
+# ----------------------------------------------------------------------------------------------
+# The demonstrations here, and ailrs.py's run folders (its checkpoint, policy, config and
+# results), are written and read through these three: this is the lowest module that writes
+# files, and imports go one way (ailrs -> expert -> highway -> lidar).
+
+def write_atomic(path, write):
+    """Write a file atomically: ``write(f)`` fills a temporary file beside ``path`` (binary
+    mode), which is synced and renamed over ``path``, so ``path`` always holds either the old
+    file or the complete new one, even if the process dies while writing.
+
+    ``path`` must be absent or a regular file: a folder, a device such as /dev/null, a pipe or
+    a symbolic link is never replaced (OSError). The file gets the mode open() would give it
+    (0666 less the umask), not mkstemp's 0600. Temporary files that a dead process left behind
+    for the same ``path`` are removed first (a live process's are its own: the temporary
+    file's name holds its pid). An OSError while writing (a full disk, say) names ``path``.
+    """
+    path = os.fspath(path)
+    folder, name = os.path.split(os.path.abspath(path))
+    if os.path.lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode):
+        raise OSError(errno.EEXIST, "is not a regular file (a folder, a device, a link, ...); "
+                      "it is not replaced", path)
+    prefix = f".{name[:100]}.tmp-"   # short enough for any name the file system allows
+    for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(prefix) + "*")):
+        owner = os.path.basename(stale)[len(prefix):].split("-")[0]
+        if owner.isdigit() and _process_exists(int(owner)):
+            continue
+        try:
+            os.unlink(stale)
+        except FileNotFoundError:
+            pass
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{prefix}{os.getpid()}-")
+    try:
+        mask = os.umask(0o022)   # read the umask (only by setting it), then restore it
+        os.umask(mask)
+        os.fchmod(fd, 0o666 & ~mask)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        _unlink_if_there(tmp)
+        raise OSError(error.errno, f"cannot write it ({error.strerror or error})",
+                      path) from None
+    except BaseException:
+        _unlink_if_there(tmp)
+        raise
+
+
+def _unlink_if_there(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _process_exists(pid):
+    """Whether a process with this pid exists (on this machine)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:     # another user's
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def file_lock(path, what):
+    """Hold the lock file ``path`` for the block, or raise an OSError naming the process that
+    holds it: one writer at a time for ``what`` (a run folder, a demonstrations file).
+
+    The lock is the operating system's (fcntl.flock on the open lock file), so it dies with its
+    process: a lock file a killed process left is stale, and is taken over. The file holds the
+    owner's pid and command line, for the message. Removed as the block ends. Where fcntl is
+    missing (Windows), the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            with os.fdopen(fd, "rb") as f:
+                owner = f.read(200).decode("utf-8", "replace").strip() or "another process"
+            raise OSError(errno.EBUSY, f"{what} is being written by process {owner}; wait "
+                          "for it to end, or stop it", path) from None
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(path))
+        except FileNotFoundError:   # its owner removed it meanwhile: lock the new one
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        program = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+        os.write(fd, f"{os.getpid()} ({program})\n".encode("utf-8", "replace"))
+        yield
+    finally:
+        _unlink_if_there(path)
+        os.close(fd)
+
+
+def npz_headers(path, max_bytes):
+    """{name: (shape, dtype)} of every array in a .npz file, read from the .npy headers alone.
+
+    No array data is read, so a hostile file costs milliseconds, not its inflated size. Refused
+    with ValueError: a member that is not a .npy array, an object array (it would need pickle),
+    a header that disagrees with the size stored in the zip, or arrays that would take more
+    than ``max_bytes`` together.
+    """
+    headers, total = {}, 0
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            name = info.filename[:-4] if info.filename.endswith(".npy") else None
+            if name is None:
+                raise ValueError(f"member {info.filename!r} is not a .npy array")
+            with archive.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read(f)
+                header_bytes = f.tell()
+            if dtype.hasobject:
+                raise ValueError(f"array {name!r} holds Python objects (it would need pickle)")
+            size = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+            if info.file_size != header_bytes + size:
+                raise ValueError(f"array {name!r} declares {shape} {dtype} ({size} bytes) but "
+                                 f"stores {info.file_size - header_bytes}")
+            total += size
+            if total > max_bytes:
+                raise ValueError(f"the arrays would take more than {max_bytes} bytes")
+            headers[name] = (tuple(shape), dtype)
+    return headers
+
+
+# ----------------------------------------------------------------------------------------------
 # Demonstrations
 # ----------------------------------------------------------------------------------------------
 @dataclasses.dataclass
@@ -408,7 +554,7 @@ def load(path, env=None):
     """Read demonstrations written by `save`; every problem raises ValueError naming it.
 
     The sizes and dtypes every array declares are checked against each other and against
-    MAX_DEMO_BYTES before its data is read (`ailrs.npz_headers`), so a small file that would
+    MAX_DEMO_BYTES before its data is read (`npz_headers`), so a small file that would
     inflate to gigabytes is refused in milliseconds. With ``env`` given, the observation size
     must match that env's.
     """

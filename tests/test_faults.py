@@ -581,7 +581,7 @@ def test_atomic_writes_honour_the_umask_and_clean_up_after_a_kill(tmp_path):
     other.write_text("x")
     old = os.umask(0o027)
     try:
-        ailrs.write_atomic(target, lambda f: f.write(b"{}"))
+        expert.write_atomic(target, lambda f: f.write(b"{}"))
     finally:
         os.umask(old)
     assert target.read_bytes() == b"{}"
@@ -598,7 +598,7 @@ def test_atomic_writes_refuse_what_is_not_a_regular_file(tmp_path):
     link.symlink_to(target)
     for path in (fifo, link, tmp_path):
         with pytest.raises(OSError, match="not a regular file") as caught:
-            ailrs.write_atomic(path, lambda f: f.write(b"ours"))
+            expert.write_atomic(path, lambda f: f.write(b"ours"))
         assert caught.value.filename == str(path)
     assert fifo.is_fifo() and link.is_symlink() and target.read_text() == "theirs"
     for path in (fifo, link):
@@ -617,16 +617,16 @@ def test_atomic_writes_name_the_file_and_keep_a_live_writers_temporary_file(tmp_
         def disk_full(f):
             raise OSError(28, "No space left on device")
         with pytest.raises(OSError) as caught:
-            ailrs.write_atomic(target, disk_full)
+            expert.write_atomic(target, disk_full)
         assert caught.value.filename == str(target) and "No space" in str(caught.value)
         assert live.exists() and not target.exists()
     finally:
         sleeper.kill()
         sleeper.wait()
-    ailrs.write_atomic(target, lambda f: f.write(b"{}"))      # its writer is dead: stale now
+    expert.write_atomic(target, lambda f: f.write(b"{}"))      # its writer is dead: stale now
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.json"]
     long_name = tmp_path / ("x" * 250)                        # the file system allows 255
-    ailrs.write_atomic(long_name, lambda f: f.write(b"ok"))
+    expert.write_atomic(long_name, lambda f: f.write(b"ok"))
     assert long_name.read_bytes() == b"ok"
 
 
@@ -654,15 +654,15 @@ def test_out_refuses_a_folder_that_holds_anything_but_a_run(tmp_path, run_copy):
 
 
 def hold_locks(*paths):
-    """A process holding every lock file in `paths` as ailrs.file_lock does, until killed."""
+    """A process holding every lock file in `paths` as expert.file_lock does, until killed."""
     proc = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(f"""
             import contextlib, sys, time
             sys.path.insert(0, {str(ROOT)!r})
-            import ailrs
+            import expert
             with contextlib.ExitStack() as stack:
                 for path in {[str(p) for p in paths]!r}:
-                    stack.enter_context(ailrs.file_lock(path, "it"))
+                    stack.enter_context(expert.file_lock(path, "it"))
                 print("locked", flush=True)
                 time.sleep(60)
         """)], stdout=subprocess.PIPE, text=True)
@@ -688,7 +688,7 @@ def test_a_second_writer_gets_one_line_naming_the_owner(run_copy, tmp_path):
         owner.wait()
     stale = run_copy / ailrs.LOCK_FILE          # its owner was killed: its lock is stale
     assert stale.read_text().startswith(f"{owner.pid} ")
-    with ailrs.file_lock(stale, "the run"):     # taken over at once
+    with expert.file_lock(stale, "the run"):     # taken over at once
         assert stale.read_text().startswith(f"{os.getpid()} ")
     assert not stale.exists()                   # and removed with the lock
     assert snapshot(run_copy) == before
