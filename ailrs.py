@@ -36,7 +36,8 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class Hyperparameters:
-    """Algorithm 1's inputs and the choices the paper leaves open (`train` documents each)."""
+    """Algorithm 1's inputs and the choices the paper leaves open (`Config` documents each,
+    with its default and limits)."""
     n_directions: int             # N, directions sampled an iteration (2N rollouts)
     top_k: int                    # K, directions used in the update of theta
     step_size: float              # alpha
@@ -684,9 +685,110 @@ def _check_demos(demos, n_actions, n_features=None):
 # train: Algorithm 1 with checked arguments, resume and worker processes
 # ---------------------------------------------------------------------------------------------
 
-def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=0.05, seed=0,
-          workers=1, disc_steps=10, disc_lr=0.5, disc_l2=0.0, disc_loss="ls",
-          rollout_reward="sum", max_steps=None, callback=None, state=None, oracle=None):
+# ---------------------------------------------------------------------------------------------
+# The settings: one source for each one's default, help and limits (CleanRL's Args)
+# ---------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Config:
+    """Every setting, each with its default and its one-line help: `train`'s keyword defaults,
+    the command line's flags (--n-directions, ...) and a run folder's config.json all come from
+    here, and LIMITS and CHOICES below say what each may be. The defaults are the experiment's."""
+
+    iters: int = 200
+    """Max Iteration: the number of AILRS iterations."""
+    n_directions: int = 32
+    """N: random directions sampled per iteration (2N rollouts)."""
+    top_k: int = 32
+    """K: number of best directions used in the update of theta (K = N: all of them)."""
+    step_size: float = 0.025
+    """α: the ARS step size."""
+    noise: float = 0.05
+    """ν: scale of the exploration noise, θ ± νδ."""
+    disc_steps: int = 10
+    """Gradient steps on the discriminator D_φ per iteration."""
+    disc_lr: float = 0.5
+    """Step size of the discriminator's gradient descent."""
+    # The curvature of D's loss grows with the largest eigenvalue of the normalised states'
+    # second moment: with many strongly correlated features a smaller step may be needed.
+    disc_l2: float = 0.0
+    """L2 weight on the discriminator's weights."""
+    disc_loss: str = "ls"
+    """The discriminator's loss: ls (the paper's least squares) or ce (GAIL's cross-entropy)."""
+    rollout_reward: str = "sum"
+    """A rollout's reward from its steps' -log(1 - D): sum (departure 2) or mean (the paper's)."""
+    reward: str = "discriminator"
+    """discriminator (AILRS), or oracle: a diagnostic rewarding the expert's actions, not imitation."""
+    seed: int = 0
+    """The one seed of training (directions and training episodes)."""
+    workers: int = 0
+    """Processes for the 2N rollouts; 0 means all cores. Results do not depend on it."""
+    demo_episodes: int = 20
+    """Expert episodes recorded as demonstrations (env seeds 2**31 + i)."""
+    eval_episodes: int = 20
+    """Held-out evaluation episodes per policy (env seeds 2**31 + 10**6 + i)."""
+    eval_every: int = 20
+    """Evaluate θ_t (no noise) every this many iterations for the learning curve; 0: never."""
+    curve_episodes: int = 10
+    """Held-out episodes of each learning-curve point (env seeds 2**31 + 2·10**6 + i)."""
+    bc_steps: int = 2000
+    """Gradient steps of the behaviour-cloning fit."""
+    n_rays: int = 16
+    """LIDAR rays of the highway (the paper's simulator: 360; the highway's default: 32)."""
+    episode_seconds: float = 40.0
+    """Episode length in seconds (decisions at 2 Hz)."""
+    vehicles: int = 12
+    """Other vehicles on the highway."""
+
+
+# What each setting may be. `train`, the command line and a run folder's config.json go through
+# the same checks (`_check_setting`). A number: (int or float, lowest, highest[, True: lowest excluded]);
+# the bounds keep every run finite (a step size of 1e308 would overflow theta) and its memory
+# and time sane. A word: one of CHOICES.
+LIMITS = {
+    "iters": (int, 1, 10**6), "n_directions": (int, 1, 1024), "top_k": (int, 1, 1024),
+    "step_size": (float, 0.0, 100.0, True), "noise": (float, 0.0, 100.0, True),
+    "disc_steps": (int, 0, 10**4), "disc_lr": (float, 0.0, 100.0, True),
+    "disc_l2": (float, 0.0, 100.0), "seed": (int, 0, 2**32 - 1),
+    "workers": (int, 0, 4 * (os.cpu_count() or 1)),
+    "demo_episodes": (int, 1, 10**4), "eval_episodes": (int, 1, 10**4),
+    "eval_every": (int, 0, 10**6), "curve_episodes": (int, 1, 1000), "bc_steps": (int, 0, 10**6),
+    "n_rays": (int, 1, 3600), "episode_seconds": (float, 0.0, 3600.0, True),
+    "vehicles": (int, 0, 1000),
+}
+CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "rollout_reward": ("sum", "mean"),
+           "reward": ("discriminator", "oracle")}
+
+
+def _allowed(field):
+    """What a numeric setting may be, in words (as the command line says it)."""
+    kind, low, high, *above = LIMITS[field]
+    shown = str if kind is int else "{:g}".format
+    return (f"{'a whole number' if kind is int else 'a number'} {'>' if above else '>='} "
+            f"{shown(low)} and <= {shown(high)}")
+
+
+def _check_setting(name, field, value):
+    """`value` (as LIMITS's int or float for a number) if the setting `field` may be it (LIMITS,
+    CHOICES); else a ValueError calling it `name` (a keyword, "--flag" or "file: field")."""
+    if field in CHOICES:
+        if not (isinstance(value, str) and value in CHOICES[field]):
+            raise ValueError(f"{name} must be one of {', '.join(CHOICES[field])}; got {value!r}")
+        return value
+    kind, low, high, *above = LIMITS[field]
+    number = value.item() if isinstance(value, (np.integer, np.floating)) else value
+    whole = isinstance(number, int) and not isinstance(number, bool)
+    if not ((whole or (kind is float and isinstance(number, float)))
+            and (low < number if above else low <= number) and number <= high):
+        raise ValueError(f"{name} must be {_allowed(field)}; got {value!r}")
+    return kind(number)
+
+
+def train(env, demos, *, iters, n_directions=Config.n_directions, top_k=Config.top_k,
+          step_size=Config.step_size, noise=Config.noise, seed=Config.seed, workers=1,
+          disc_steps=Config.disc_steps, disc_lr=Config.disc_lr, disc_l2=Config.disc_l2,
+          disc_loss=Config.disc_loss, rollout_reward=Config.rollout_reward, max_steps=None,
+          callback=None, state=None, oracle=None):
     """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`.
 
     Works with any environment with gymnasium's API and a discrete action space
@@ -705,25 +807,15 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
             object with .observations and .actions.
         iters: the total number of iterations to reach (t goes up to iters). When resuming from
             `state`, only the iterations from state.iteration to iters are run.
-        n_directions: N, random directions sampled per iteration (2N rollouts).
-        top_k: K, directions used in the update, 1 <= K <= N.
-        step_size: alpha, the ARS step size (divided by N sigma_R, see `ars_update`).
-        noise: nu, the scale of the perturbations theta +- nu delta_i.
-        seed: the one seed every random draw derives from (directions and env seeds).
+        n_directions, top_k, step_size, noise, seed, disc_steps, disc_lr, disc_l2, disc_loss,
+            rollout_reward: N, K, alpha, nu, the seed every random draw derives from, and the
+            discriminator's settings: the fields of `Config`, whose one-line docstrings say what
+            each is, with Config's defaults (the experiment's) and LIMITS and CHOICES's range.
         workers: processes that run the rollouts; 1 runs them in this process. Where the env
             can step many episodes at once (it has batch_of(size), as the highway does, or its
             env.unwrapped has, under gymnasium's wrappers), each process runs its share in
             lockstep (`rollout_batch`). The result is bit-identical for any number, batched or
             not.
-        disc_steps: gradient steps on the discriminator per iteration.
-        disc_lr: the discriminator's gradient-descent step size. The curvature of its loss grows
-            with the largest eigenvalue of the normalised states' second moment, so with many
-            strongly correlated features a smaller step may be needed.
-        disc_l2: L2 weight on the discriminator's weights (see Discriminator).
-        disc_loss: the discriminator's loss: "ls", the paper's least squares (default), or "ce",
-            GAIL's cross-entropy, for comparison.
-        rollout_reward: a rollout's reward from its steps' -log(1 - D): "sum" (default, a
-            departure from the paper, see `algorithm_1`) or "mean", the paper's expectation.
         max_steps: cap on the length of a training rollout, or None to let the env end episodes.
         callback: called as callback(state, record) after every iteration, with a TrainState
             snapshot that training never changes afterwards (save it to checkpoint; keep the
@@ -795,20 +887,15 @@ def train(env, demos, *, iters, n_directions=16, top_k=8, step_size=0.05, noise=
     return LinearPolicy(theta, *mu_sigma(stat)), record.history
 
 
-def _check_hyperparameters(*, n_directions, top_k, step_size, noise, disc_steps, disc_lr,
-                           disc_l2, disc_loss, rollout_reward, seed, max_steps):
-    """The Hyperparameters a run keeps (and a resumed run must repeat), checked."""
-    n_directions = _check_int("n_directions", n_directions, 1)
-    return Hyperparameters(
-        n_directions=n_directions, top_k=_check_int("top_k", top_k, 1, n_directions),
-        step_size=_check_float("step_size", step_size), noise=_check_float("noise", noise),
-        disc_steps=_check_int("disc_steps", disc_steps, 0),
-        disc_lr=_check_float("disc_lr", disc_lr),
-        disc_l2=_check_float("disc_l2", disc_l2, allow_zero=True),
-        disc_loss=_check_choice("disc_loss", disc_loss, DISCRIMINATOR_LOSSES),
-        rollout_reward=_check_choice("rollout_reward", rollout_reward, ("sum", "mean")),
-        seed=_check_int("seed", seed, 0),
-        max_steps=None if max_steps is None else _check_int("max_steps", max_steps, 1))
+def _check_hyperparameters(*, max_steps, **settings):
+    """The Hyperparameters a run keeps (and a resumed run must repeat), checked: each setting
+    against its LIMITS or CHOICES, K <= N, and max_steps None or >= 1."""
+    hp = {field: _check_setting(field, field, value) for field, value in settings.items()}
+    if hp["top_k"] > hp["n_directions"]:
+        raise ValueError(f"top_k must be at most n_directions ({hp['n_directions']}); got "
+                         f"{hp['top_k']}")
+    return Hyperparameters(**hp, max_steps=None if max_steps is None
+                           else _check_int("max_steps", max_steps, 1))
 
 
 def _pairs_digest(observations, actions):
@@ -1464,82 +1551,11 @@ EVAL_SEED_BASE = 2**31 + 10**6
 CURVE_SEED_BASE = 2**31 + 2 * 10**6     # the learning curve's episodes (see Config.eval_every)
 
 
-@dataclasses.dataclass
-class Config:
-    """The experiment's settings; every field is a command-line flag (--n-directions, ...)."""
-
-    iters: int = 200
-    """Max Iteration: the number of AILRS iterations."""
-    n_directions: int = 32
-    """N: random directions sampled per iteration (2N rollouts)."""
-    top_k: int = 32
-    """K: number of best directions used in the update of theta (K = N: all of them)."""
-    step_size: float = 0.025
-    """α: the ARS step size."""
-    noise: float = 0.05
-    """ν: scale of the exploration noise, θ ± νδ."""
-    disc_steps: int = 10
-    """Gradient steps on the discriminator D_φ per iteration."""
-    disc_lr: float = 0.5
-    """Step size of the discriminator's gradient descent."""
-    disc_l2: float = 0.0
-    """L2 weight on the discriminator's weights."""
-    disc_loss: str = "ls"
-    """The discriminator's loss: ls (the paper's least squares) or ce (GAIL's cross-entropy)."""
-    rollout_reward: str = "sum"
-    """A rollout's reward from its steps' -log(1 - D): sum (departure 2) or mean (the paper's)."""
-    reward: str = "discriminator"
-    """discriminator (AILRS), or oracle: a diagnostic rewarding the expert's actions, not imitation."""
-    seed: int = 0
-    """The one seed of training (directions and training episodes)."""
-    workers: int = 0
-    """Processes for the 2N rollouts; 0 means all cores. Results do not depend on it."""
-    demo_episodes: int = 20
-    """Expert episodes recorded as demonstrations (env seeds 2**31 + i)."""
-    eval_episodes: int = 20
-    """Held-out evaluation episodes per policy (env seeds 2**31 + 10**6 + i)."""
-    eval_every: int = 20
-    """Evaluate θ_t (no noise) every this many iterations for the learning curve; 0: never."""
-    curve_episodes: int = 10
-    """Held-out episodes of each learning-curve point (env seeds 2**31 + 2·10**6 + i)."""
-    bc_steps: int = 2000
-    """Gradient steps of the behaviour-cloning fit."""
-    n_rays: int = 16
-    """LIDAR rays of the highway (the paper's simulator: 360; the highway's default: 32)."""
-    episode_seconds: float = 40.0
-    """Episode length in seconds (decisions at 2 Hz)."""
-    vehicles: int = 12
-    """Other vehicles on the highway."""
-
-
-# What each setting may be. The command line and a run folder's config.json go through the same
-# checks (`check_config`). A number: (int or float, lowest, highest[, True: lowest excluded]);
-# the bounds keep every run finite (a step size of 1e308 would overflow theta) and its memory
-# and time sane. A word: one of CHOICES.
-LIMITS = {
-    "iters": (int, 1, 10**6), "n_directions": (int, 1, 1024), "top_k": (int, 1, 1024),
-    "step_size": (float, 0.0, 100.0, True), "noise": (float, 0.0, 100.0, True),
-    "disc_steps": (int, 0, 10**4), "disc_lr": (float, 0.0, 100.0, True),
-    "disc_l2": (float, 0.0, 100.0), "seed": (int, 0, 2**32 - 1),
-    "workers": (int, 0, 4 * (os.cpu_count() or 1)),
-    "demo_episodes": (int, 1, 10**4), "eval_episodes": (int, 1, 10**4),
-    "eval_every": (int, 0, 10**6), "curve_episodes": (int, 1, 1000), "bc_steps": (int, 0, 10**6),
-    "n_rays": (int, 1, 3600), "episode_seconds": (float, 0.0, 3600.0, True),
-    "vehicles": (int, 0, 1000),
-}
-CHOICES = {"disc_loss": tuple(DISCRIMINATOR_LOSSES), "rollout_reward": ("sum", "mean"),
-           "reward": ("discriminator", "oracle")}
-
-
 def _number_type(field):
     """The command line's type for a numeric setting: its LIMITS, one-line errors."""
     from highway import number_in
     kind, low, high, *above = LIMITS[field]
     return number_in(kind, low, high, above=bool(above))
-
-
-def _allowed(field):
-    return _number_type(field).allowed
 
 
 def check_config(config, source=None):
@@ -1550,14 +1566,7 @@ def check_config(config, source=None):
         return f"--{field.replace('_', '-')}" if source is None else f"{source}: {field}"
 
     for field in dataclasses.fields(Config):
-        value = getattr(config, field.name)
-        if field.name in CHOICES:
-            if not (isinstance(value, str) and value in CHOICES[field.name]):
-                raise ValueError(f"{name(field.name)} must be one of "
-                                 f"{', '.join(CHOICES[field.name])}; got {value!r}")
-            continue
-        if not _number_type(field.name).accepts(value):
-            raise ValueError(f"{name(field.name)} must be {_allowed(field.name)}; got {value!r}")
+        _check_setting(name(field.name), field.name, getattr(config, field.name))
     if config.top_k > config.n_directions:
         raise ValueError(f"{name('top_k')} must be at most n_directions ({config.n_directions});"
                          f" got {config.top_k}")
@@ -2002,12 +2011,15 @@ def read_curve(history):
             for record in history if "eval_agreement" in record]
 
 
+def hyperparameters(config):
+    """The Hyperparameters fields a Config sets (all but max_steps), as `train`'s keywords."""
+    return {field.name: getattr(config, field.name) for field in dataclasses.fields(Hyperparameters)
+            if field.name != "max_steps"}
+
+
 def train_arguments(config, expert):
     """`train`'s keyword arguments for a Config (all but env, demos, workers, callback, state)."""
-    return dict(iters=config.iters, n_directions=config.n_directions, top_k=config.top_k,
-                step_size=config.step_size, noise=config.noise, seed=config.seed,
-                disc_steps=config.disc_steps, disc_lr=config.disc_lr, disc_l2=config.disc_l2,
-                disc_loss=config.disc_loss, rollout_reward=config.rollout_reward,
+    return dict(iters=config.iters, **hyperparameters(config),
                 oracle=expert_oracle(expert) if config.reward == "oracle" else None)
 
 
@@ -2116,10 +2128,9 @@ def plan_resume(folder, given, demos_path):
         if other is None or demos_digest(other) != digest:
             raise ValueError(f"--demos {demos_path!r} are not the demonstrations {folder} "
                              "trained on (its demos.npz); resume without --demos")
-    expected = dict(dataclasses.asdict(_check_hyperparameters(**{
-        k: v for k, v in train_arguments(config, None).items() if k not in ("iters", "oracle")},
-        max_steps=None)),
-        demos_sha256=digest)
+    expected = dict(dataclasses.asdict(_check_hyperparameters(**hyperparameters(config),
+                                                              max_steps=None)),
+                    demos_sha256=digest)
     differing = _differing_keys(expected, state.config)
     if differing:
         raise ValueError(f"{folder}: state.npz comes from other settings than config.json "

@@ -379,7 +379,7 @@ def test_train_imitates_the_expert(demos):
         assert all(np.isfinite(value) for key, value in record.items() if key != "info_mean")
         assert all(np.isfinite(value) for value in record["info_mean"].values())
     # The running statistic saw every state of the 2N training rollouts of every iteration.
-    assert history[-1]["states_seen"] == 40 * 32 * 20
+    assert history[-1]["states_seen"] == 40 * 2 * ailrs.Config.n_directions * 20
 
 
 def test_reward_is_the_sum_over_steps(demos):
@@ -432,7 +432,8 @@ def test_plus_and_minus_rollouts_share_an_env_seed(demos):
 
 
 def test_train_stays_finite_with_a_wild_discriminator(demos):
-    policy, history = ailrs.train(ToyEnv(), demos, iters=5, disc_lr=1e6, seed=0)
+    # The largest step size LIMITS allows: D saturates (a rollout's reward reaches about 255).
+    policy, history = ailrs.train(ToyEnv(), demos, iters=5, disc_lr=100.0, seed=0)
     assert np.all(np.isfinite(policy.theta))
     assert all(np.isfinite(record["reward_max"]) for record in history)
 
@@ -522,7 +523,9 @@ def test_load_state_rejects_bad_files(demos, tmp_path):
     (dict(demos=(np.zeros((5, 4)), np.full(5, 3))), r"\[0, 3\)"),
     (dict(demos=(np.full((5, 4), np.nan), np.zeros(5, dtype=int))), "NaN"),
     (dict(demos=np.zeros((5, 4))), "demos"),
-    (dict(top_k=17), "top_k"),
+    (dict(top_k=ailrs.Config.n_directions + 1), "at most n_directions"),
+    (dict(disc_lr=1e6), r"disc_lr must be a number > 0 and <= 100"),   # the CLI's LIMITS
+    (dict(disc_loss="l2"), "ls, ce"),
     (dict(noise=0.0), "noise"),
     (dict(workers=0), "workers"),
     (dict(iters=-1), "iters"),

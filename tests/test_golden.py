@@ -129,7 +129,7 @@ def toy_run(margins):
     with kept_directions(margins) as kept:
         policy, history = ailrs.train(
             ToyEnv(max_mistakes=4), expert_demos(n_episodes=10), iters=6, n_directions=5,
-            top_k=3, seed=11, callback=lambda state, record: states.append(state))
+            top_k=3, step_size=0.05, seed=11, callback=lambda state, record: states.append(state))
     disc = states[-1].disc
     return {"theta": policy.theta, "mu": policy.mu, "sigma": policy.sigma,
             "disc_weights": disc.weights, "disc_bias": disc.bias,
@@ -146,7 +146,8 @@ def highway_run(margins):
     demos = record(env, Expert.for_env(env), 3, ailrs.DEMO_SEED_BASE)
     with kept_directions(margins) as kept:
         policy, history = ailrs.train(functools.partial(Highway, **SMALL_HIGHWAY), demos,
-                                      iters=3, n_directions=4, top_k=2, seed=3)
+                                      iters=3, n_directions=4, top_k=2, step_size=0.05,
+                                      seed=3)
     return {"theta": policy.theta, "mu": policy.mu, "sigma": policy.sigma,
             "demo_actions": [int(a) for a in demos.actions],
             "demo_lengths": [int(n) for n in demos.lengths],
