@@ -66,10 +66,11 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
 
     Input: the Hyperparameters hp, among them alpha = hp.step_size, N = hp.n_directions,
     K = hp.top_k and nu = hp.noise; the expert's pairs demo_obs (T, n), demo_actions (T,).
-    Plumbing from `train`, which changes no number: collect(thetas, mu, sigma, env_seeds) runs
-    one rollout of LinearPolicy(theta, mu, sigma) per theta and returns the Rollouts in order;
-    after_iteration records the iteration. `oracle`, a diagnostic that is not imitation, maps
-    states (m, n) to the expert's actions (m,) and replaces D's reward (see `train`).
+    Plumbing from `train`, which changes no number: collect(thetas, mu, sigma, env_seeds) is
+    `collect` below with its env bound, or one that returns the same Rollouts faster (see
+    `collect`); after_iteration records the iteration. `oracle`, a diagnostic that is not
+    imitation, maps states (m, n) to the expert's actions (m,) and replaces D's reward (see
+    `train`).
     """
     while t < iters:   # "repeat ... until Max Iteration"
         mu, sigma = mu_sigma(stat)   # mu_t, Sigma_t, frozen for the whole iteration
@@ -131,6 +132,15 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
                         disc_loss=disc_loss, expert_hat=expert_hat, policy_hat=policy_hat,
                         policy_actions=policy_actions)
     return theta, stat, disc
+
+
+def collect(env, thetas, mu, sigma, seeds, max_steps=None):
+    """"Collect 2N rollouts": one `rollout` of LinearPolicy(theta, mu, sigma) in `env` per
+    (theta, env seed), in order. `train` hands `algorithm_1` this one, or, where the env steps
+    many episodes at once or there are worker processes, `collect_batched` or `Workers.collect`:
+    they return the same Rollouts, bit for bit (a test checks it)."""
+    return [rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
+            for theta, seed in zip(thetas, seeds)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -742,9 +752,9 @@ class Config:
 
 
 # What each setting may be. `train`, the command line and a run folder's config.json go through
-# the same checks (`_check_setting`). A number: (int or float, lowest, highest[, True: lowest excluded]);
-# the bounds keep every run finite (a step size of 1e308 would overflow theta) and its memory
-# and time sane. A word: one of CHOICES.
+# the same checks (`_check_setting`). A number: (int or float, lowest, highest[, True: lowest
+# excluded]); the bounds keep every run finite (a step size of 1e308 would overflow theta) and
+# its memory and time sane. A word: one of CHOICES.
 LIMITS = {
     "iters": (int, 1, 10**6), "n_directions": (int, 1, 1024), "top_k": (int, 1, 1024),
     "step_size": (float, 0.0, 100.0, True), "noise": (float, 0.0, 100.0, True),
@@ -872,10 +882,14 @@ def train(env, demos, *, iters, n_directions=Config.n_directions, top_k=Config.t
         if workers > 1 and t < iters:
             with _stop_signals_deferred():
                 pool = Workers(env, workers)
-        collect = functools.partial(_collect, env_instance, pool, hp.max_steps, {})
+        if pool is not None:
+            collect_rollouts = functools.partial(pool.collect, max_steps=hp.max_steps)
+        else:
+            collect_rollouts = functools.partial(collect_batched, env_instance, {},
+                                                 max_steps=hp.max_steps)
         record = _IterationRecorder(history, demo_obs, demo_actions, config, callback)
-        theta, stat, disc = algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc,
-                                        rng, hp, iters=iters, after_iteration=record,
+        theta, stat, disc = algorithm_1(collect_rollouts, demo_obs, demo_actions, t, theta, stat,
+                                        disc, rng, hp, iters=iters, after_iteration=record,
                                         oracle=_oracle_on_floats(oracle))
     finally:
         if pool is not None:
@@ -993,24 +1007,21 @@ class _IterationRecorder:
         self.started = time.perf_counter()
 
 
-# The rollouts of an iteration: in this process, or in worker processes (`Workers`).
+# The rollouts of an iteration: as one batch in this process, or in worker processes (`Workers`).
 
-def _collect(env, workers, max_steps, batches, thetas, mu, sigma, seeds):
-    """`collect` for `algorithm_1`: one Rollout per (theta, env seed), in order.
-
-    An env that can step many episodes at once (it has ``batch_of(size)``, as the highway
-    does) runs them as one batch (`rollout_batch`), each worker process a share; any other
-    env runs them one by one (`rollout`). The Rollouts are the same, bit for bit, either way.
-    `batches` keeps the batches made so far, by size, for the next iteration.
-    """
-    tasks = [(theta, mu, sigma, seed, max_steps) for theta, seed in zip(thetas, seeds)]
-    if workers is None:
-        return _run_tasks(env, batches, tasks)
-    count = len(workers.processes)
-    rollouts = [None] * len(tasks)   # worker i runs tasks i, i + count, i + 2 count, ...
-    for i, share in enumerate(workers.run([tasks[i::count] for i in range(count)])):
-        rollouts[i::count] = share
-    return rollouts
+def collect_batched(env, batches, thetas, mu, sigma, seeds, max_steps=None):
+    """`collect`, stepping the rollouts as one batch (`rollout_batch`) where the env can step
+    many episodes at once: it has ``batch_of(size)``, as the highway does, looked up on
+    ``env.unwrapped`` where there is one (gymnasium's wrappers, as gymnasium.make adds them, do
+    not pass it on; the batch then runs without them). Any other env runs `collect`. The
+    Rollouts are the same, bit for bit. `batches` keeps the batches made so far, by size."""
+    batch_of = getattr(getattr(env, "unwrapped", env), "batch_of", None)
+    if not callable(batch_of) or not thetas:
+        return collect(env, thetas, mu, sigma, seeds, max_steps)
+    if len(thetas) not in batches:
+        batches[len(thetas)] = batch_of(len(thetas))
+    policies = [LinearPolicy(theta, mu, sigma) for theta in thetas]
+    return rollout_batch(batches[len(thetas)], policies, seeds=seeds, max_steps=max_steps)
 
 
 class WorkerDied(RuntimeError):
@@ -1019,8 +1030,9 @@ class WorkerDied(RuntimeError):
 
 class Workers:
     """PLUMBING: `count` worker processes for the rollouts, each with its own environment and a
-    pipe of its own to this process. `run` hands worker i the i-th share of an iteration's
-    tasks and returns their rollouts; `stop` ends every worker, always within a few seconds.
+    pipe of its own to this process. `collect` hands worker i the i-th share of an iteration's
+    rollouts (`run` sends the shares and waits for the answers); `stop` ends every worker,
+    always within a few seconds.
 
     Why not multiprocessing.Pool or concurrent.futures.ProcessPoolExecutor: their workers share
     one task queue and one result queue, each guarded by a lock between processes. A worker
@@ -1057,6 +1069,16 @@ class Workers:
         except BaseException:
             self.stop()
             raise
+
+    def collect(self, thetas, mu, sigma, seeds, max_steps=None):
+        """`collect` in the workers: worker i runs rollouts i, i + count, i + 2 count, ... (by
+        `collect_batched`); the Rollouts come back in order."""
+        count = len(self.processes)
+        shares = [(thetas[i::count], mu, sigma, seeds[i::count], max_steps) for i in range(count)]
+        rollouts = [None] * len(thetas)
+        for i, share in enumerate(self.run(shares)):
+            rollouts[i::count] = share
+        return rollouts
 
     def run(self, shares):
         """Worker i's rollouts of shares[i], for every i. A Ctrl-C or SIGTERM meanwhile waits for
@@ -1185,8 +1207,9 @@ def _stop_signals_deferred():
 
 def _worker_main(env, pipe, parent_ends, parent):
     """A worker process (see `Workers`): make its own environment, then run every share of
-    tasks the parent sends, sending back ("rollouts", [Rollout, ...]) or ("error", exception),
-    until the parent closes the pipe or is gone; then end quietly, without a traceback."""
+    rollouts the parent sends (thetas, mu, sigma, seeds, max_steps), sending back
+    ("rollouts", [Rollout, ...]) or ("error", exception), until the parent closes the pipe or
+    is gone; then end quietly, without a traceback."""
     for signum in _STOP_SIGNALS:
         signal.signal(signum, signal.SIG_IGN)
     for end in parent_ends:      # inherited on fork; closed, so the parent's close is our EOF
@@ -1202,11 +1225,12 @@ def _worker_main(env, pipe, parent_ends, parent):
             while not pipe.poll(1.0):
                 if os.getppid() != parent:
                     return       # the parent died without closing the pipe (SIGKILL)
-            tasks = pipe.recv()
+            thetas, mu, sigma, seeds, max_steps = pipe.recv()
             try:
                 if failure is not None:
                     raise failure
-                reply = ("rollouts", _run_tasks(env, batches, tasks))
+                reply = ("rollouts", collect_batched(env, batches, thetas, mu, sigma, seeds,
+                                                     max_steps))
             except Exception as error:
                 reply = ("error", _picklable(error))
             pipe.send(reply)
@@ -1249,25 +1273,6 @@ def _one_blas_thread():
                 setter(1)
                 return True
     return False
-
-
-def _run_tasks(env, batches, tasks):
-    """Run rollout tasks (theta, mu, sigma, seed, max_steps) in `env`, batched if it can.
-
-    batch_of is looked up on ``env.unwrapped`` where the env has one (gymnasium's wrappers, as
-    gymnasium.make adds them, do not pass it on): the batch then runs without the wrappers.
-    """
-    if not tasks:
-        return []
-    batch_of = getattr(getattr(env, "unwrapped", env), "batch_of", None)
-    if not callable(batch_of):
-        return [rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
-                for theta, mu, sigma, seed, max_steps in tasks]
-    if len(tasks) not in batches:
-        batches[len(tasks)] = batch_of(len(tasks))
-    policies = [LinearPolicy(theta, mu, sigma) for theta, mu, sigma, _, _ in tasks]
-    return rollout_batch(batches[len(tasks)], policies, seeds=[task[3] for task in tasks],
-                         max_steps=tasks[0][4])
 
 
 def rollout_batch(batch, policies, *, seeds, max_steps=None):
@@ -1717,9 +1722,9 @@ def dagger(env, oracle, demos, *, rounds=8, episodes=20, bc_steps=2000, seed_bas
         # of the pairs does not matter).
         ### BEGIN SOLUTION dagger
         policy = LinearPolicy(*fit_bc(states, actions, n_actions, steps=bc_steps))
-        tasks = [(policy.theta, policy.mu, policy.sigma, seed_base + r * episodes + i, None)
-                 for i in range(episodes)]
-        for visited in _run_tasks(env, {}, tasks):       # the learner's own states ...
+        seeds = [seed_base + r * episodes + i for i in range(episodes)]
+        for visited in collect_batched(env, {}, [policy.theta] * episodes, policy.mu,
+                                       policy.sigma, seeds):   # the learner's own states ...
             states = np.concatenate([states, visited.observations])
             actions = np.concatenate([actions, oracle(visited.observations)])  # ... labelled
         ### END SOLUTION dagger
