@@ -1278,11 +1278,11 @@ def _one_blas_thread():
 def rollout_batch(batch, policies, *, seeds, max_steps=None):
     """`rollout` of policies[b] from seeds[b] for every b, in lockstep in a batch env.
 
-    `batch` steps len(policies) episodes at once: reset(seeds) -> (observations (B, n), info)
-    and step(actions (B,)) -> (observations, rewards, terminated, truncated, info), with an
-    ended episode left as it is until the next reset, and info_of(b, info) giving episode b's
-    info dict (`highway.HighwayBatch` is one). The policies' scores are one batched matrix
-    product; numpy computes it exactly as B separate `LinearPolicy.act` would, so the
+    `batch` steps len(policies) episodes at once: ``run_episodes(act, seeds, max_steps)``, with
+    act(observations (B, n), running (B,)) -> actions (B,), returns (observations (B, T, n),
+    actions (B, T), rewards (B, T), infos, lengths (B,)), and ``info_of(b, info)`` gives
+    episode b's info dict (`highway.HighwayBatch` is one). The policies' scores are one batched
+    matrix product; numpy computes it exactly as B separate `LinearPolicy.act` would, so the
     Rollouts equal those of `rollout`, bit for bit (a test checks it).
     """
     if max_steps is not None:
@@ -1290,37 +1290,22 @@ def rollout_batch(batch, policies, *, seeds, max_steps=None):
     n = policies[0].n_features
     weights = np.stack([policy._weights for policy in policies])    # (B, p, n)
     offsets = np.stack([policy._offset for policy in policies])     # (B, p)
-    obs, _ = batch.reset(seeds=[None if seed is None else int(seed) for seed in seeds])
-    obs = _check_array("an observation of the env",
-                       np.asarray(obs, dtype=np.float64).reshape(len(policies), -1),
-                       (len(policies), n))
-    running = np.ones(len(policies), dtype=bool)
-    states, actions = [], []                     # per step: (B, n) and (B,), for every episode
-    env_returns = [0.0] * len(policies)
-    lengths = np.zeros(len(policies), dtype=np.int64)
-    last_infos = [None] * len(policies)
-    while running.any():
-        action = np.argmax(np.matmul(weights, obs[:, :, None])[:, :, 0] - offsets, axis=1)
-        states.append(obs)
-        actions.append(np.where(running, action, -1))
-        obs, rewards, terminated, truncated, info = batch.step(action)
-        lengths += running
-        ended = running & (terminated | truncated)
-        if max_steps is not None:
-            ended |= running & (lengths >= max_steps)
-        for b in np.flatnonzero(running):
-            env_returns[b] += float(rewards[b])
-            if ended[b]:
-                last_infos[b] = batch.info_of(b, info)
-        running &= ~ended
-        obs = np.asarray(obs, dtype=np.float64).reshape(len(policies), n)
-    states, actions = np.stack(states, axis=1), np.stack(actions, axis=1)   # (B, T_max, ...)
+
+    def act(obs, running):
+        obs = _check_array("an observation of the env",
+                           np.asarray(obs, dtype=np.float64).reshape(len(policies), -1),
+                           (len(policies), n))
+        return np.argmax(np.matmul(weights, obs[:, :, None])[:, :, 0] - offsets, axis=1)
+
+    states, actions, rewards, infos, lengths = batch.run_episodes(
+        act, [None if seed is None else int(seed) for seed in seeds], max_steps)
     rollouts = []
-    for b in range(len(policies)):
-        observations = _check_array("an observation of the env", states[b, :lengths[b]],
-                                    (None, n))
-        rollouts.append(Rollout(observations, actions[b, :lengths[b]].astype(np.int64),
-                                env_returns[b], int(lengths[b]), last_infos[b]))
+    for b, length in enumerate(lengths):
+        observations = _check_array("an observation of the env",
+                                    np.asarray(states[b, :length], dtype=np.float64), (None, n))
+        rollouts.append(Rollout(observations, actions[b, :length].astype(np.int64),
+                                sum(float(reward) for reward in rewards[b, :length]), int(length),
+                                batch.info_of(b, infos[length - 1])))
     return rollouts
 
 

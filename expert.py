@@ -250,26 +250,16 @@ def run_episodes(env, policy, seeds):
     has), or is a callable obs → action, called on each running episode's observation in turn;
     it must not keep state between calls (`RandomPolicy` does: record it with `run_episode`).
     """
-    batch = env.batch_of(len(seeds))
-    obs, _ = batch.reset(seeds=list(seeds))
-    observations, actions, infos, rewards = [], [], [], []
-    lengths = np.zeros(len(seeds), dtype=np.int64)   # an ended episode stays ended
     act_batch = getattr(policy, "act_batch", None)
-    while not batch.done.all():
-        running = ~batch.done
+
+    def act(obs, running):
         if act_batch is not None:
-            action = np.asarray(act_batch(obs), dtype=np.int64)
-        else:
-            # as the policy gives them: the highway refuses 3.9 or True, never truncates them
-            action = np.array([policy(o) if r else 0 for o, r in zip(obs, running)])
-        observations.append(obs)
-        actions.append(action)
-        obs, reward, _, _, info = batch.step(action)
-        infos.append(info)
-        rewards.append(reward)
-        lengths += running
-    observations, actions, rewards = (np.stack(observations, axis=1), np.stack(actions, axis=1),
-                                      np.stack(rewards, axis=1))    # (B, steps, ...)
+            return np.asarray(act_batch(obs), dtype=np.int64)
+        # as the policy gives them: the highway refuses 3.9 or True, never truncates them
+        return np.array([policy(o) if r else 0 for o, r in zip(obs, running)])
+
+    batch = env.batch_of(len(seeds))
+    observations, actions, rewards, infos, lengths = batch.run_episodes(act, list(seeds))
     episodes = []
     for b, length in enumerate(lengths):
         episode_infos = [batch.info_of(b, info) for info in infos[:length]]

@@ -71,7 +71,8 @@ config is checked for it), so nobody pops up in view, and slowing down does not 
 Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep, the numpy state
 with a leading episode axis and each episode in its own pymunk space, and `Highway` is a batch
 of one. Episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)``
-stepped with the same actions; the trainer runs its rollouts that way (``env.batch_of(B)``).
+stepped with the same actions; the trainer runs its rollouts that way (``env.batch_of(B)``),
+through the one batched episode loop, `HighwayBatch.run_episodes`.
 
 Where each part is: a decision step is `HighwayBatch.step`, in five phases, each a method::
 
@@ -496,6 +497,36 @@ class HighwayBatch:
             if np.any(np.diff(xs) < CAR_LENGTH):
                 raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in "
                                  f"lane {lane}")
+
+    # ------------------------------------------------------------------ whole episodes
+    def run_episodes(self, act, seeds, max_steps=None):
+        """Episode b from ``seeds[b]`` for every b, stepped in lockstep until each has ended or
+        taken ``max_steps`` steps: the one batched episode loop (training's rollouts, DAgger,
+        evaluation and the expert's recordings all run through it).
+
+        ``act(observations (B, n_obs) float32, running (B,) bool) -> actions (B,)`` decides
+        each step; the actions of episodes not running are ignored. Returns ``(observations
+        (B, T, n_obs), actions (B, T), rewards (B, T), infos, lengths (B,))``: episode b is its
+        first ``lengths[b]`` steps, and ``infos[t]`` is step t's info (`info_of` gives one
+        episode's entries).
+        """
+        obs, _ = self.reset(seeds)
+        running = ~self.done
+        observations, actions, rewards, infos = [], [], [], []
+        lengths = np.zeros(self.size, dtype=np.int64)
+        while running.any():
+            action = np.asarray(act(obs, running))
+            observations.append(obs)
+            actions.append(action)
+            obs, reward, _, _, info = self.step(action)
+            rewards.append(reward)
+            infos.append(info)
+            lengths += running
+            running &= ~self.done
+            if max_steps is not None:
+                running &= lengths < max_steps
+        return (np.stack(observations, axis=1), np.stack(actions, axis=1),
+                np.stack(rewards, axis=1), infos, lengths)
 
     # ------------------------------------------------------------------ step
     def step(self, actions):
