@@ -29,28 +29,32 @@ Between decisions, ``physics_hz / decision_hz`` physics substeps run the ADAS fu
 
 A lane change is *counted* (``info["lane_changes"]``) when the lane that holds the ego's centre
 differs from the previous decision step's, as in the paper's simulator; the lane-change reward
-is paid per LEFT / RIGHT *decision*. So an aborted change costs reward but counts nothing.
+is paid per LEFT / RIGHT *decision*, holding one during a change too. So a change aborted
+before the ego's centre crossed into the new lane costs reward but counts nothing, and one
+aborted after it counts twice (there and back).
 
 Observation: float32 vector of ``n_rays + 6`` values, each in [0, 1]::
 
     [0, n_rays)   LIDAR ranges / lidar_range, ray k at heading + 2πk / n_rays
                   (k = 0 ahead, n_rays/4 left, n_rays/2 behind, 3·n_rays/4 right)
-    n_rays + 0    left warning:  1 if changing left now is unsafe (a vehicle in the left lane
-                  near the ego, see `HighwayBatch._observations`, or no lane to the left), else 0
+    n_rays + 0    left warning:  1 if changing left now is unsafe (no lane to the left, or a
+                  vehicle in the left lane within 8 m + 2 s of closing speed of the ego's
+                  centre: `HighwayBatch._observations`), else 0
     n_rays + 1    right warning: the same on the right
     n_rays + 2    front warning: 1 if the gap to the vehicle ahead in the ego's lane is below
                   5 m + 1.5 s of the ego's speed, else 0
     n_rays + 3    forward distance: bumper gap to the vehicle ahead in the ego's lane
                   / lidar_range, 1 if none within range
-    n_rays + 4    forward vehicle speed / speed_max, 1 if none within range
-    n_rays + 5    own speed / speed_max
+    n_rays + 4    forward vehicle speed / speed_max_kmh, 1 if none within range
+    n_rays + 5    own speed / speed_max_kmh
 
 The lanes are the lanes that hold the ego's centre. Warnings and the forward vehicle come from
 the simulator's state (the paper's simulator provides them the same way); the rest is LIDAR.
 
 Reward (for evaluation only; imitation never sees it), per decision step::
 
-    longitudinal  (v − v_min) / (v_max − v_min), clipped to [0, 1]
+    longitudinal  (v − v_min) / (v_max − v_min), clipped to [0, 1], v the ego's speed at the
+                  step's end and v_min, v_max the set-speed band (speed_min_kmh, speed_max_kmh)
     lane change   −0.5 per LEFT / RIGHT decision that is not a violation
     overtake      +0.5 per vehicle the ego passed during the step
     violation     −0.1 per lane change towards a road edge
@@ -65,7 +69,8 @@ violations), ``overtakes``, ``violations``,
 Traffic keeps a constant density around the ego: a vehicle more than ``traffic_behind`` metres
 behind the ego is moved ahead to the far end of the window, one more than ``traffic_ahead``
 ahead is moved behind (up to RESPAWN_SPREAD = 40 m inside the window's other end), each only
-into a lane where it overlaps no one. Both landing zones lie beyond the LIDAR's range (the
+into a lane with RESPAWN_GAP = 25 m free around it (else it waits, and is tried again the next
+step). Both landing zones lie beyond the LIDAR's range (the
 config is checked for it), so nobody pops up in view, and slowing down does not empty the road.
 
 Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep, the numpy state
@@ -74,15 +79,21 @@ of one. Episode b of a batch reset with seed s is, bit for bit, ``Highway().rese
 stepped with the same actions; the trainer runs its rollouts that way (``env.batch_of(B)``),
 through the one batched episode loop, `HighwayBatch.run_episodes`.
 
-Where each part is: a decision step is `HighwayBatch.step`, in five phases, each a method::
+Where each part is: a decision step is `HighwayBatch.step`: its actions are checked
+(`_check_actions`), then five phases run, each a method::
 
     1. the supervisor's decision   _supervisor_decision (the set-speed, and lane changes:
                                    _command_lane_changes)
-    2. the other drivers           _traffic_decisions (MOBIL: _traffic_lane_changes, _mobil_gain)
+    2. the other drivers           _traffic_decisions: traffic that left the window comes back
+                                   (_recycle_traffic), every vehicle finds its leader
+                                   (_find_leaders, which phase 3's IDM follows), MOBIL once a
+                                   second (_traffic_lane_changes, _mobil_gain)
     3. the physics substeps        _physics (IDM: idm_acceleration; the lane-change manoeuvre:
-                                   _physics_substep; collisions: pymunk, see PymunkWorld)
-    4. the outcome                 _outcome (the reward: _reward_terms)
-    5. the observation             _observations (the LIDAR: lidar.py)
+                                   _physics_substep, _lateral_position, smoothstep; collisions:
+                                   pymunk, see PymunkWorld); it also counts the overtakes
+    4. the outcome                 _outcome (the lane-change count; the reward: _reward_terms;
+                                   termination)
+    5. the observation             _observations (the LIDAR: lidar.py), then the info (_info)
 
 Run ``python highway.py`` to watch a short drive in the terminal.
 """
@@ -230,6 +241,9 @@ def _checked_action(action):
     return a
 
 
+_IDM_DV_SCALE = 1.0 / (2.0 * math.sqrt(IDM_ACC_MAX * IDM_COMFORT_BRAKE))   # 1 / (2√(a_max b))
+
+
 def idm_acceleration(v, v0, gap, v_lead):
     """IDM acceleration (m/s²), vectorised: a_max [1 − (v/v₀)^δ − (s*/s)²].
 
@@ -243,8 +257,6 @@ def idm_acceleration(v, v0, gap, v_lead):
     return np.maximum(np.minimum(IDM_ACC_MAX * (1.0 - free - interaction), IDM_ACC_MAX),
                       -MAX_BRAKE)
 
-
-_IDM_DV_SCALE = 1.0 / (2.0 * math.sqrt(IDM_ACC_MAX * IDM_COMFORT_BRAKE))
 
 
 def smoothstep(p):
@@ -347,7 +359,7 @@ class HighwayBatch:
         self.steps = np.zeros(B, dtype=np.int64)           # decision steps since the reset
         self.time = np.zeros(B)                            # s since the reset
         self.start_x = np.zeros(B)
-        self.ego_lane = np.zeros(B, dtype=np.int64)        # the lane counted at the last step
+        self.counted_lane = np.zeros(B, dtype=np.int64)    # the ego's lane as last counted
         self.counters = {"lane_changes": np.zeros(B, dtype=np.int64),
                          "lane_change_decisions": np.zeros(B, dtype=np.int64),
                          "overtakes": np.zeros(B, dtype=np.int64),
@@ -448,7 +460,7 @@ class HighwayBatch:
         self.steps[b], self.time[b], self.start_x[b] = 0, 0.0, 0.0
         for counter in self.counters.values():
             counter[b] = 0
-        self.ego_lane[b] = ego_lane
+        self.counted_lane[b] = ego_lane
         self.world.sync([b], self.x, self.y, self.heading)
         self.world.touched[b] = False
         self.done[b] = False
@@ -546,10 +558,10 @@ class HighwayBatch:
             raise RuntimeError("call reset() before step(), and again after an episode ends "
                                "(terminated or truncated)")
         actions = self._check_actions(actions, active)
-        lane_change, violation = self._supervisor_decision(active, actions)
+        change_decided, violation = self._supervisor_decision(active, actions)
         self._traffic_decisions(active)
         collided, passed = self._physics(active)
-        reward, terms, terminated, truncated = self._outcome(active, lane_change, violation,
+        reward, terms, terminated, truncated = self._outcome(active, change_decided, violation,
                                                              passed, collided)
         episodes = np.flatnonzero(active)
         self._obs[episodes] = self._observations(episodes)
@@ -572,13 +584,14 @@ class HighwayBatch:
             set_speed[slower] = np.maximum(set_speed[slower] - c["speed_step_kmh"] * KMH,
                                            self.v_min)
         commands = active & (actions >= LEFT)   # LEFT or RIGHT
-        lane_change = violation = np.zeros(self.size, dtype=bool)
+        change_decided = np.zeros(self.size, dtype=bool)   # LEFT/RIGHT, accepted
+        violation = np.zeros(self.size, dtype=bool)        # LEFT/RIGHT towards a road edge
         if commands.any():
             accepted = self._command_lane_changes(commands, np.where(actions == LEFT, 1, -1))
-            lane_change, violation = commands & accepted, commands & ~accepted
-            self.counters["lane_change_decisions"] += lane_change
+            change_decided, violation = commands & accepted, commands & ~accepted
+            self.counters["lane_change_decisions"] += change_decided
             self.counters["violations"] += violation
-        return lane_change, violation
+        return change_decided, violation
 
     def _traffic_decisions(self, active):
         """Phase 2, the other drivers: traffic that left the window comes back at its other end,
@@ -609,7 +622,7 @@ class HighwayBatch:
         passed = np.count_nonzero(ahead_before & (self.x[:, 1:] <= self.x[:, :1]), axis=1)
         return collided, np.where(active, passed, 0)
 
-    def _outcome(self, active, lane_change, violation, passed, collided):
+    def _outcome(self, active, change_decided, violation, passed, collided):
         """Phase 4: the counters, the reward and its terms (see `_reward_terms`), and whether
         each episode ended: terminated by a collision, truncated by the time (or distance)
         limit. Returns (reward, terms, terminated, truncated), each (B,)."""
@@ -617,11 +630,11 @@ class HighwayBatch:
         self.steps += active
         self.counters["overtakes"] += passed
         lane = self._ego_lanes()
-        changed = active & (lane != self.ego_lane)   # a lane change is counted here
+        changed = active & (lane != self.counted_lane)   # a lane change is counted here
         self.counters["lane_changes"] += changed
-        self.ego_lane = np.where(changed, lane, self.ego_lane)
+        self.counted_lane = np.where(changed, lane, self.counted_lane)
         self.counters["collision"] |= collided
-        terms = self._reward_terms(active, lane_change, violation, passed, collided)
+        terms = self._reward_terms(active, change_decided, violation, passed, collided)
         terminated = collided
         distance = self.x[:, 0] - self.start_x
         limit = self.steps >= self.max_steps
@@ -769,9 +782,10 @@ class HighwayBatch:
 
     def _mobil_gain(self, episodes, idle, acc_now, direction):
         """(len(episodes), n): what each vehicle of `episodes` gains in its own acceleration by
-        moving one lane in `direction` (-1 right, +1 left) now, by MOBIL's two criteria; -inf
-        where the move is not allowed (no lane there, the vehicle not `idle`) or not safe.
-        `acc_now` is its IDM acceleration in its own lane."""
+        moving one lane in `direction` (-1 right, +1 left) now: MOBIL's incentive where its
+        safety criterion holds, -inf where the move is not allowed (no lane there, the vehicle
+        not `idle`) or not safe. `acc_now` is its IDM acceleration in its own lane. The caller
+        compares the gain with MOBIL_GAIN, the incentive's threshold."""
         x, v, v0 = self.x[episodes], self.v[episodes], self.v0[episodes]
         target = self.lane_from[episodes] + direction
         allowed = idle & (target >= 0) & (target < self.lanes)
@@ -782,7 +796,8 @@ class HighwayBatch:
         ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
         behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
         lead = np.argmin(ahead, axis=2)          # the new leader in the target lane ...
-        follower = np.argmin(behind, axis=2)     # ... and the new follower
+        follower = np.argmin(behind, axis=2)     # ... and the new follower (where there is
+        # none, argmin picks vehicle 0 at an infinite gap, which drops IDM's interaction term)
         b, i = np.arange(len(episodes))[:, None], self._index
         # IDM's acceleration in the target lane, behind the new leader; and the new
         # follower's, behind the vehicle that moved in front of it.
@@ -871,12 +886,12 @@ class HighwayBatch:
         return obs
 
     # ------------------------------------------------------------------ the reward and the info
-    def _reward_terms(self, active, lane_change, violation, passed, collided):
+    def _reward_terms(self, active, change_decided, violation, passed, collided):
         """The paper's reward terms for one decision step (see the module docstring), as
         (B,) arrays, 0 in the episodes that were not running."""
         longitudinal = np.clip((self.v[:, 0] - self.v_min) / (self.v_max - self.v_min), 0.0, 1.0)
         return {"reward_longitudinal": np.where(active, longitudinal, 0.0),
-                "reward_lane_change": np.where(lane_change, -0.5, 0.0),
+                "reward_lane_change": np.where(change_decided, -0.5, 0.0),
                 "reward_overtake": 0.5 * passed,
                 "reward_violation": np.where(violation, -0.1, 0.0),
                 "reward_collision": np.where(collided, -10.0, 0.0)}
