@@ -3,8 +3,9 @@
     python tests/bench.py            # decision steps per second, one env and a batch of 32,
                                      # and the training loop batched and one by one (one core)
     python tests/bench.py --quick    # shorter runs
-    python tests/bench.py --sweep search         # AILRS settings: agreement, speed, collisions (slow)
-    python tests/bench.py --sweep discriminator  # a second round
+    python tests/bench.py --sweep climb --seeds 0 1   # AILRS settings: theta_t's agreement, speed,
+                                                 # collisions along training (slow; the figures:
+                                                 # EXERCISES.md, search-budget's key)
     python tests/bench.py --dagger               # what agreement the linear policy class can reach
     python tests/bench.py --lidar                # microseconds a LIDAR scan: scan, scan_reference
     python tests/bench.py --signals 300          # Ctrl-C, a SIGTERM to the process group and a
@@ -18,6 +19,57 @@
 Each speed is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process; a batch counts the steps of all
 its episodes.
+
+What it printed on this project's 2-core machine, shared with other work. Between windows the
+same command moved by up to 2x (the training loop's one-by-one figure read 1.52 and 2.97 s an
+iteration), so ratios are taken within one window. ``python tests/bench.py``:
+
+    decision steps per second, one process;   one env  batch of 32
+    defaults (5 lanes, 12 vehicles, 10/2 Hz, 32 rays)                     1594        12969  (8.1x)
+    the experiment's highway (defaults with 16 rays)                      1156        10998  (9.5x)
+    paper's LIDAR (defaults with 360 rays)                                 976         2434  (2.5x)
+    highway-v0 settings (4 lanes, 50 vehicles, 15/1 Hz, 16 rays)           640         1894  (3.0x)  (121x and 357x highway-v0's 5.3)
+
+    the training loop, one process, N = 16 (32 rollouts an iteration), seconds an iteration:
+      one by one 3.127   batched 0.281   (11.1x)
+
+(The loop's label was fixed text then. The loop trains with the experiment's N,
+``ailrs.Config.n_directions``, which was 32 in the code that printed this: 64 rollouts an
+iteration. The label now prints the N it runs.)
+
+* A batch of 32 against one env: 7.4-9.6x more decision steps a second on the 16- and 32-ray
+  highways (the run above and an earlier one). With 360 rays the LIDAR's 360 C calls an
+  episode-step dominate and batching buys 2.2-2.5x.
+* The training loop: 11.1x faster batched than one by one through the same code in the run
+  above (9.5x and 10.6x in two other windows). Against the code before batching (`ailrs.train`
+  at N 16, K 8, one process, best of three runs of six iterations, each pair measured in the same
+  window): 0.79-1.02 s an iteration there, 0.16-0.19 s batched, 4.5-6.3x.
+* The single env is slower than before batching: as a batch of one it pays the batch's masks and
+  bookkeeping on every step. At the experiment's 16 rays 1,590-1,720 decision steps a second
+  against 2,120-3,160 for the code before batching (best of five runs of 2,000 steps, pairs
+  measured in the same window; the table's 1,156 caught a slower moment); the table's 1,594 at
+  the default 32 rays is below the 2,000 the unbatched env reached. Everything that runs many
+  episodes (training, evaluation, DAgger) batches; demonstrations and ``python highway.py`` run
+  one episode at a time.
+* Where a batched step's time goes (cProfile, 32 episodes): the LIDAR's segment queries (about
+  0.8 us each, 16 an episode, chipmunk's C query made directly), pymunk's pose sync and collision
+  step (1.26 syncs an episode-step, through pymunk's public batch API), then the vectorised IDM,
+  MOBIL and observation. Before batching a step was mostly numpy call overhead on 13-element
+  arrays; batching turns 32 of those calls into one.
+
+``python tests/bench.py --signals 60`` stops a training with 2 workers of the main job's settings
+60 times each way, at random moments 0.05-1 s into a run, and counts a stop that takes over 30 s
+as hung: a SIGTERM to the process group, a SIGKILL to one worker, a Ctrl-C, and a Ctrl-C with the
+wait for the iteration's rollouts (at most 2 s) left out ("plain"). An iteration's rollouts took
+about 2.5 s, so most stops waited the full 2 s:
+
+    group-sigterm 60 group SIGTERMs: 0 hung (no stop within 30 s); stop took median 2.083 s, 99th percentile 2.131 s, max 2.135 s
+    worker-kill   60 worker SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.038 s, 99th percentile 0.063 s, max 0.065 s
+    deferred      60 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 2.040 s, 99th percentile 2.114 s, max 2.115 s
+    plain         60 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 0.020 s, 99th percentile 0.038 s, max 0.041 s
+
+``python tests/bench.py --gymnasium --steps 2000`` and ``--lidar``: the README ("Speed") and
+EXERCISES.md (lidar-scan's key) have what they printed.
 """
 
 import argparse
@@ -75,7 +127,7 @@ def batch_steps_per_second(config, steps, size=32, seed=0, repeats=3):
 
 def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):
     """Best of ``repeats``: seconds per AILRS iteration in one process (the experiment's
-    highway, its demonstrations, N = 16), from the second iteration on."""
+    highway and settings, 5 demonstration episodes), from the second iteration on."""
     import functools
 
     import ailrs
@@ -100,9 +152,9 @@ def training_seconds_per_iteration(make_env, iters=6, repeats=3, **settings):
 # reports.
 VALIDATION_SEED_BASE = 2**31 + 3 * 10**6
 
-# The settings that the sweeps compared (the README has the figures). Three more were
-# measured with options since removed for not helping (quadratic discriminator features, a
-# perturbation scale relative to ||theta||, 40-step training rollouts): see the README.
+# The settings that the sweeps compared (EXERCISES.md's key of search-budget has the figures).
+# Three more were measured with options since removed for not helping (quadratic discriminator
+# features, a perturbation scale relative to ||theta||, 40-step training rollouts): see there.
 SWEEPS = {
     "climb": [
         dict(n_directions=16, top_k=8, step_size=0.05),
@@ -434,7 +486,9 @@ def main(argv=None):
         print(f"{name:64s} {single:9.0f} {batched:12.0f}{extra}")
     one_by_one = training_seconds_per_iteration(OneByOne)
     batched = training_seconds_per_iteration(Highway)
-    print(f"\nthe training loop, one process, N = 16 (32 rollouts an iteration), seconds an "
+    import ailrs
+    n = ailrs.Config().n_directions
+    print(f"\nthe training loop, one process, N = {n} ({2 * n} rollouts an iteration), seconds an "
           f"iteration:\n  one by one {one_by_one:.3f}   batched {batched:.3f}   "
           f"({one_by_one / batched:.1f}x)")
     return 0
