@@ -138,6 +138,13 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
     Exercise("gymnasium", "experiment", "AILRS on a gymnasium classic-control environment",
              _ailrs("test_train_imitates_the_expert", "test_demos_as_an_object"),
              needs=TRAINING),
+    # The peer's packages are never installed for the suite: the checks are what the comparison
+    # stands on (AILRS's env steps, GAIL's envs as one HighwayBatch, the same demonstrations).
+    Exercise("peer-gail", "experiment", "does GAIL need more data than AILRS? imitation's GAIL",
+             _ailrs("test_train_imitates_the_expert")
+             + ["tests/test_batch.py::test_each_episode_of_a_batch_is_the_single_env_bit_for_bit",
+                "tests/test_expert.py::test_recording_is_deterministic"],
+             needs=TRAINING),
 ]
 BY_ID = {exercise.id: exercise for exercise in EXERCISES}
 
