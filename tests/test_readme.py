@@ -1,9 +1,15 @@
-"""The README's maps of the code agree with the code: the departures from the paper and the
-Algorithm 1 line → code table."""
+"""The README agrees with the code: the departures from the paper, the Algorithm 1 line → code
+table, the sample output's shape, the stated defaults and flags, and the figures it states twice
+(figures from runs of minutes are kept by the command quoted beside them instead)."""
 
 import ast
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
+
+import ailrs
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK = "Departure from the paper:"
@@ -74,3 +80,132 @@ def test_algorithm_1_table_quotes_code_that_is_in_ailrs():
         assert snippets, row
         for snippet in snippets:
             assert snippet in source, snippet
+
+
+# ------------------------------------------------------------------ the figures, kept in step
+NUMBER = re.compile(r"[-+]?\d[\d,]*(?:\.\d+)?")
+SAMPLE_RUN = "`python ailrs.py --iters 200 --out /tmp/r1` printed"
+# A run of seconds that prints every kind of line the sample shows (its expert changes lanes,
+# so no "n/a"; its second iteration evaluates theta_t).
+TINY = ["--iters", "2", "--eval-every", "2", "--curve-episodes", "1", "--workers", "1",
+        "--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-episodes", "2",
+        "--episode-seconds", "20", "--bc-steps", "50"]
+
+
+def readme():
+    return (ROOT / "README.md").read_text(encoding="utf-8")
+
+
+def block_after(marker):
+    """The first fenced block after `marker` in the README, as lines."""
+    text = readme()
+    start = text.index("```", text.index(marker))
+    start = text.index("\n", start) + 1
+    return text[start:text.index("\n```", start)].splitlines()
+
+
+def shape(line):
+    """A printed line with its numbers (and bars) blanked, spacing collapsed."""
+    return " ".join(re.sub(r"#+", "#", NUMBER.sub("#", line)).split())
+
+
+def table(title):
+    """{first cell: [cells]} of the first markdown table in the README's section `title`."""
+    rows = [r for r in readme_section(title).splitlines() if r.startswith("| ") and "---" not in r]
+    return {cells[0]: cells[1:] for cells in
+            ([c.strip() for c in r.strip("|").split("|")] for r in rows[1:])}
+
+
+def sample_rows():
+    """{policy: [figures]} of the comparison table in the README's sample output."""
+    rows = {}
+    for line in block_after(SAMPLE_RUN):
+        words = line.split()
+        if words and words[0] in ("expert", "ailrs", "bc"):
+            rows[words[0]] = [float(w) for w in words[1:] if w != "±"][::2]   # the means
+    return rows
+
+
+COLUMNS = ("speed", "lane_changes", "normalized", "lane_change_reward", "overtakes",
+           "collisions", "return", "agreement", "switches")
+
+
+def test_the_sample_output_has_the_shape_of_what_ailrs_prints(tmp_path):
+    sample = [line for line in block_after(SAMPLE_RUN) if line.strip() and line.strip() != "..."]
+    assert sample[0] == "run folder /tmp/r1" and len(sample) >= 8
+    out = tmp_path / "r1"
+    r = subprocess.run([sys.executable, "ailrs.py", *TINY, "--out", str(out)], cwd=ROOT,
+                       capture_output=True, encoding="utf-8", timeout=300,
+                       env=dict(os.environ, PYTHONIOENCODING="utf-8"))
+    assert r.returncode == 0, r.stderr
+    printed = [shape(line.replace(str(out), "/tmp/r1")) for line in r.stdout.splitlines()
+               if line.strip()]
+    for line in sample:
+        assert shape(line) in printed, line
+    # in the order ailrs.py prints them
+    positions = [printed.index(shape(line)) for line in sample]
+    assert positions == sorted(positions), positions
+
+
+def test_the_figures_that_stand_twice_agree():
+    rows = sample_rows()
+    ailrs_row, expert, bc = (dict(zip(COLUMNS, rows[k])) for k in ("ailrs", "expert", "bc"))
+    seeds = table("The paper's comparison at six seeds")
+    seed_0 = dict(zip(("speed", "normalized", "lane_change_reward", "overtakes", "collisions",
+                       "switches", "agreement"), seeds["0"]))
+    for key, cell in seed_0.items():   # the sample is seed 0
+        decimals = len(cell.split(".")[1]) if "." in cell else 0
+        assert f"{ailrs_row[key]:.{decimals}f}" == cell, (key, cell, ailrs_row[key])
+    # What the prose says of the six seeds.
+    normalized = [float(cells[1]) for cells in seeds.values()]
+    assert sum(x > 1 for x in normalized) == 5
+    assert all(float(cells[2]) < expert["lane_change_reward"] for cells in seeds.values())
+    assert max(abs(float(c[0]) - expert["speed"]) for c in seeds.values()) <= 0.015 * expert["speed"]
+    assert max(abs(float(c[3]) - expert["overtakes"]) for c in seeds.values()) <= 0.12 * expert["overtakes"]
+    assert all(float(cells[4]) == 0 for cells in seeds.values())
+    oracle = readme_section("A weak reward, or a starved search? The oracle diagnostic")
+    mean = lambda column: sum(float(c[column]) for c in seeds.values()) / len(seeds)  # noqa: E731
+    assert f"It reaches {mean(7):.2f} on average against AILRS's\n{mean(6):.2f}" in oracle
+    assert sum(float(c[7]) < float(c[6]) for c in seeds.values()) == 2   # "less at two seeds"
+    # BC's switches, as the sample printed them.
+    bc_text = readme_section("BC's decision changes")
+    assert (f"BC switches {bc['switches']:.2f} times an episode against the expert's "
+            f"{expert['switches']:.2f}") in " ".join(bc_text.split())
+
+
+def test_the_gail_summary_agrees_with_its_table():
+    lines = block_after("nice -n 10 python tests/peer_gail.py --jobs 4` printed")
+    per_million = {m: [float(x) for x in re.findall(rf"^{m} seed \d: .*\((\d+) CPU s per million\)",
+                                                     "\n".join(lines), flags=re.M)]
+                   for m in ("AILRS", "GAIL")}
+    ratio = max(per_million["GAIL"]) / max(per_million["AILRS"])
+    text = " ".join(readme_section("Against GAIL").split())
+    assert f"costs it {ratio:.1f} times less CPU" in text
+    spreads = []
+    for line in lines:
+        if line.startswith("| ") and "(" in line and "---" not in line and "env steps" not in line:
+            for cell in line.split(" | ")[1:]:
+                values = [float(v) for v in re.findall(r"(\d\.\d\d) \(", cell)]
+                if len(values) == 2:
+                    spreads.append(abs(values[0] - values[1]))
+    assert f"differ by up to {max(spreads):.2f}" in text
+
+
+def test_the_stated_defaults_and_flags_are_the_code_s():
+    text = " ".join(readme().split())
+    c = ailrs.Config()
+    assert (f"(N = {c.n_directions}, K = {c.top_k}, α = {c.step_size}, ν = {c.noise})") in text
+    helped = subprocess.run([sys.executable, "ailrs.py", "--help"], cwd=ROOT, capture_output=True,
+                            encoding="utf-8", env=dict(os.environ, PYTHONIOENCODING="utf-8"))
+    flags = set(re.findall(r"--[a-z][a-z-]*", helped.stdout))
+    named = set(re.findall(r"`(--[a-z][a-z-]*)", readme_section("The command line")))
+    assert len(named) >= 20 and named <= flags, named - flags
+
+
+def test_no_issue_numbers_or_commit_hashes():
+    for name in ("README.md", "EXERCISES.md"):
+        text = (ROOT / name).read_text(encoding="utf-8")
+        assert not re.search(r"(?<![\w&])#\d+\b|\bissues? \d", text), name
+        hashes = [h for h in re.findall(r"\b[0-9a-f]{7,40}\b", text)
+                  if re.search(r"\d", h) and re.search(r"[a-f]", h)]
+        assert hashes == [] or name == "EXERCISES.md" and set(hashes) == {"9a83fefcb62da523"}, hashes
