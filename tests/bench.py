@@ -34,8 +34,8 @@ iteration), so ratios are taken within one window. ``python tests/bench.py``:
       one by one 3.127   batched 0.281   (11.1x)
 
 (The loop's label was fixed text then. The loop trains with the experiment's N,
-``ailrs.Config.n_directions``, which was 32 in the code that printed this: 64 rollouts an
-iteration. The label now prints the N it runs.)
+``ailrs.Config.n_directions``, already 32 when this was recorded, so the figure is most likely
+for N = 32, 64 rollouts an iteration. The label now prints the N it runs.)
 
 * A batch of 32 against one env: 7.4-9.6x more decision steps a second on the 16- and 32-ray
   highways (the run above and an earlier one). With 360 rays the LIDAR's 360 C calls an
