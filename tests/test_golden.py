@@ -14,7 +14,7 @@ differ from one machine to the next; a correct program can only be pinned to a t
 RTOL sits between two measurements (`python tests/test_golden.py --diff` prints them): another
 SIMD or BLAS path moves a pinned float by at most about 1e-13 of its scale, while a one-number
 change of the program (ARS's step size by 1 in 2,500, IDM's time gap 1.5 s -> 1.51 s) moves one
-by 1e-6 or more. The README's "What holds bit for bit" has the figures.
+by 1e-6 or more. The README's "Same seed, same numbers" has the figures.
 
 The discrete pins are safe from rounding only where no decision was a near tie, so the tests
 also check the margins: every kept direction beat every dropped one, and every pinned action
