@@ -1,5 +1,7 @@
 """Every bad input and fault ends in one clear line and the right exit code, never a traceback,
-and nothing is silently wrong. Each command-line case runs as a subprocess.
+and nothing is silently wrong. A command-line case runs in this process through the script's
+own entry point (in_process.run_here) unless a process of its own is the point: signals, killed
+workers or parents, an output encoding; a few cases run both ways and must give the same.
 
 Exit codes: 0 done, 1 the file system (or training) failed, 2 a bad argument or file, 130
 Ctrl-C, 143 SIGTERM.
@@ -27,6 +29,7 @@ import ailrs
 import expert
 from expert import Expert, record, save
 from highway import Highway
+from in_process import run_here
 from toy_env import ToyEnv, expert_demos
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -84,7 +87,7 @@ def snapshot(folder):
 def finished_run(tmp_path_factory):
     """A finished 2-iteration run folder; cases copy it before changing anything."""
     folder = tmp_path_factory.mktemp("runs") / "done"
-    r = run("ailrs.py", "--iters", 2, "--workers", 1, "--out", folder, *TINY)
+    r = run_here("ailrs.py", "--iters", 2, "--workers", 1, "--out", folder, *TINY)
     assert r.returncode == 0, r.stderr
     return folder
 
@@ -157,30 +160,50 @@ def edit_config(folder, **changes):
     ("highway.py", ["--seed", BIG], ["--seed"]),
 ])
 def test_bad_flags_exit_2_with_one_line(script, args, words):
-    assert_one_line(run(script, *args), 2, *words)
+    assert_one_line(run_here(script, *args), 2, *words)
+
+
+@pytest.mark.parametrize("script, args", [
+    ("ailrs.py", ["--iters", "0"]),                  # argparse: exit 2
+    ("ailrs.py", ["--eval", "/no/such/run"]),        # a ValueError of the run: exit 2
+    ("ailrs.py", ["--out", "{file}"]),               # an OSError: exit 1
+    ("ailrs.py", ["--help"]),                        # exit 0, on stdout
+    ("expert.py", ["--episodes", "0"]),
+    ("expert.py", ["--out", "/nonexistent-dir/x.npz"]),
+    ("highway.py", ["--seconds", "inf"]),
+    ("highway.py", ["--seconds", "2", "--fps", "0"]),   # a drive, printed
+])
+def test_a_run_in_this_process_is_the_scripts_own_run(tmp_path, script, args):
+    # The cases here run in this process (run_here); each way must give the same exit code and
+    # output as `python SCRIPT ...`.
+    (tmp_path / "file").write_text("x")
+    args = [arg.format(file=tmp_path / "file") for arg in args]
+    here, there = run_here(script, *args), run(script, *args)
+    assert (here.returncode, here.stdout, here.stderr) == \
+        (there.returncode, there.stdout, there.stderr)
 
 
 # ------------------------------------------------------------------ the file system: exit 1
 def test_out_at_a_file_or_under_one(tmp_path):
     file = tmp_path / "a-file"
     file.write_text("x")
-    assert_one_line(run("ailrs.py", "--out", file, *TINY), 1, str(file), "not a run folder")
-    assert_one_line(run("ailrs.py", "--out", file / "run", *TINY), 1, "Not a directory")
+    assert_one_line(run_here("ailrs.py", "--out", file, *TINY), 1, str(file), "not a run folder")
+    assert_one_line(run_here("ailrs.py", "--out", file / "run", *TINY), 1, "Not a directory")
 
 
 @pytest.mark.parametrize("mode", ["--eval", "--resume", "--watch"])
 def test_a_file_given_as_a_run_folder(tmp_path, mode):
     file = tmp_path / "a-file"
     file.write_text("x")
-    assert_one_line(run("ailrs.py", mode, file), 1, str(file), "not a run folder")
+    assert_one_line(run_here("ailrs.py", mode, file), 1, str(file), "not a run folder")
 
 
 def test_read_only_out_folder_and_working_folder(tmp_path, read_only):
     folder = tmp_path / "ro"
     folder.mkdir()
     read_only(folder)
-    assert_one_line(run("ailrs.py", "--out", folder, *TINY), 1, str(folder), "read-only")
-    r = run("ailrs.py", *TINY, cwd=folder)   # the default run folder, runs/<time>-seed0
+    assert_one_line(run_here("ailrs.py", "--out", folder, *TINY), 1, str(folder), "read-only")
+    r = run_here("ailrs.py", *TINY, cwd=folder)   # the default run folder, runs/<time>-seed0
     assert_one_line(r, 1, "'runs/")
     assert list(folder.iterdir()) == []
 
@@ -189,12 +212,12 @@ def test_read_only_out_folder_and_working_folder(tmp_path, read_only):
 def test_read_only_run_folder(run_copy, read_only, mode):
     before = snapshot(read_only(run_copy))
     args = [mode, run_copy] + (["--iters", 3] if mode == "--resume" else [])
-    assert_one_line(run("ailrs.py", *args), 1, str(run_copy), "read-only")
+    assert_one_line(run_here("ailrs.py", *args), 1, str(run_copy), "read-only")
     assert snapshot(run_copy) == before
 
 
 def test_expert_out_in_a_missing_folder():
-    assert_one_line(run("expert.py", "--out", "/nonexistent-dir/x.npz"), 2, "cannot write")
+    assert_one_line(run_here("expert.py", "--out", "/nonexistent-dir/x.npz"), 2, "cannot write")
 
 
 # ------------------------------------------------------------------ a run folder edited by hand
@@ -212,43 +235,43 @@ def test_expert_out_in_a_missing_folder():
 def test_config_json_is_checked_like_the_command_line(run_copy, changes, words, mode):
     edit_config(run_copy, **changes)
     before = snapshot(run_copy)
-    assert_one_line(run("ailrs.py", mode, run_copy, "--fps", 0) if mode == "--watch"
-                    else run("ailrs.py", mode, run_copy), 2, *words)
+    assert_one_line(run_here("ailrs.py", mode, run_copy, "--fps", 0) if mode == "--watch"
+                    else run_here("ailrs.py", mode, run_copy), 2, *words)
     assert snapshot(run_copy) == before
 
 
 def test_config_json_that_is_not_json(run_copy):
     (run_copy / "config.json").write_text("{iters: 2")
-    assert_one_line(run("ailrs.py", "--eval", run_copy), 2, "not valid JSON")
+    assert_one_line(run_here("ailrs.py", "--eval", run_copy), 2, "not valid JSON")
 
 
 def test_progress_csv_that_is_not_a_file(run_copy):
     (run_copy / "progress.csv").unlink()
     (run_copy / "progress.csv").mkdir()
     before = snapshot(run_copy)
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 1, "progress.csv",
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 3), 1, "progress.csv",
                     "is not a file")
     assert snapshot(run_copy) == before
 
 
 def test_resume_before_the_run_end_changes_nothing(run_copy):
     before = snapshot(run_copy)
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 1), 2,
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 1), 2,
                     "at iteration 2, past --iters 1")
     assert snapshot(run_copy) == before
-    assert run("ailrs.py", "--resume", run_copy).returncode == 0   # config.json still good
+    assert run_here("ailrs.py", "--resume", run_copy).returncode == 0   # config.json still good
 
 
 def test_resume_without_a_checkpoint_refuses(run_copy):
     (run_copy / "state.npz").unlink()
     before = snapshot(run_copy)
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "no state.npz")
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "no state.npz")
     assert snapshot(run_copy) == before
 
 
 def test_resume_without_its_demonstrations_refuses(run_copy):
     (run_copy / "demos.npz").unlink()
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "demos.npz",
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "demos.npz",
                     "missing")
 
 
@@ -256,36 +279,36 @@ def test_resume_with_other_demonstrations_refuses(run_copy, tmp_path):
     env = Highway(**TINY_HIGHWAY)
     other = tmp_path / "other.npz"
     save(other, record(env, Expert.for_env(env), 2, 123))
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3, "--demos", other), 2,
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 3, "--demos", other), 2,
                     "are not the demonstrations")
 
 
 def test_resume_with_a_changed_setting_refuses(run_copy):
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--noise", 0.1), 2,
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--noise", 0.1), 2,
                     "cannot change ['noise']")
 
 
 def test_eval_and_watch_take_no_other_settings(run_copy):
-    assert_one_line(run("ailrs.py", "--eval", run_copy, "--iters", 5), 2, "give no others")
+    assert_one_line(run_here("ailrs.py", "--eval", run_copy, "--iters", 5), 2, "give no others")
 
 
 def test_a_checkpoint_from_other_settings_refuses(run_copy, tmp_path):
     other = tmp_path / "other"
-    r = run("ailrs.py", "--iters", 1, "--workers", 1, "--out", other, *TINY, "--noise", 0.2)
+    r = run_here("ailrs.py", "--iters", 1, "--workers", 1, "--out", other, *TINY, "--noise", 0.2)
     assert r.returncode == 0, r.stderr
     shutil.copy(other / "state.npz", run_copy / "state.npz")
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "other settings",
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "other settings",
                     "noise")
 
 
 def test_damaged_checkpoint_and_policy(run_copy):
     data = (run_copy / "state.npz").read_bytes()
     (run_copy / "state.npz").write_bytes(data[: len(data) // 2])
-    assert_one_line(run("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "not a valid")
+    assert_one_line(run_here("ailrs.py", "--resume", run_copy, "--iters", 3), 2, "not a valid")
     (run_copy / "policy.npz").write_bytes(b"PK\x03\x04 not really")
-    assert_one_line(run("ailrs.py", "--eval", run_copy), 2, "not a valid policy file")
+    assert_one_line(run_here("ailrs.py", "--eval", run_copy), 2, "not a valid policy file")
     (run_copy / "policy.npz").unlink()
-    assert_one_line(run("ailrs.py", "--watch", run_copy, "--fps", 0), 2, "no such policy file")
+    assert_one_line(run_here("ailrs.py", "--watch", run_copy, "--fps", 0), 2, "no such policy file")
 
 
 def test_a_policy_that_does_not_fit_the_highway(run_copy):
@@ -295,14 +318,14 @@ def test_a_policy_that_does_not_fit_the_highway(run_copy):
     np.savez(run_copy / "policy.npz", **arrays)
     before = snapshot(run_copy)
     for args in (["--eval", run_copy], ["--watch", run_copy, "--fps", 0]):
-        assert_one_line(run("ailrs.py", *args), 2, "shape (3, 14)", "needs (5, 14)")
+        assert_one_line(run_here("ailrs.py", *args), 2, "shape (3, 14)", "needs (5, 14)")
     assert snapshot(run_copy) == before
 
 
 def test_resume_rewrites_a_damaged_progress_file(run_copy):
     with open(run_copy / "progress.csv", "a") as f:
         f.write("2,0.5,0.4,garbage-without-a-newline")
-    r = run("ailrs.py", "--resume", run_copy, "--iters", 3)
+    r = run_here("ailrs.py", "--resume", run_copy, "--iters", 3)
     assert r.returncode == 0, r.stderr
     lines = (run_copy / "progress.csv").read_text().splitlines()
     assert len(lines) == 4 and [line.split(",")[0] for line in lines[1:]] == ["0", "1", "2"]
@@ -396,10 +419,10 @@ def test_a_signal_during_training_keeps_the_checkpoint(tmp_path, signum, code, e
     results = json.loads((folder / "results.json").read_text())
     assert results["iteration"] == done and not results["finished"]
     assert f"after {done} of 2000 iterations (training did not finish)" in stdout
-    r = run("ailrs.py", "--resume", folder, "--iters", done + 1)
+    r = run_here("ailrs.py", "--resume", folder, "--iters", done + 1)
     assert r.returncode == 0, r.stderr
     straight = tmp_path / "straight"
-    assert run("ailrs.py", "--iters", done + 1, "--workers", 1, "--out", straight,
+    assert run_here("ailrs.py", "--iters", done + 1, "--workers", 1, "--out", straight,
                *TINY).returncode == 0
     for key in ("theta", "mu", "sigma"):
         np.testing.assert_array_equal(np.load(folder / "policy.npz")[key],
@@ -470,7 +493,7 @@ def test_a_killed_worker_ends_training_with_one_line_and_the_checkpoint(tmp_path
                     "worker 2 of 2", f"pid {workers[1]}", "SIGKILL", f"--resume {folder}")
     assert gone(workers[0])
     done = ailrs.load_state(folder / "state.npz").iteration
-    r = run("ailrs.py", "--resume", folder, "--iters", done + 1)
+    r = run_here("ailrs.py", "--resume", folder, "--iters", done + 1)
     assert r.returncode == 0, r.stderr
 
 
@@ -510,25 +533,25 @@ def test_train_names_a_dead_worker_and_passes_on_a_workers_error():
 # ------------------------------------------------------------------ demonstrations
 def test_a_demos_run_resumes_with_exactly_its_demonstrations(tmp_path):
     demos = tmp_path / "demos.npz"
-    r = run("expert.py", "--episodes", 2, "--n-rays", 8, "--out", demos, "--seed", 7)
+    r = run_here("expert.py", "--episodes", 2, "--n-rays", 8, "--out", demos, "--seed", 7)
     assert r.returncode == 0, r.stderr
     common = ["--demos", demos, "--workers", 1, *TINY]
     whole, part = tmp_path / "whole", tmp_path / "part"
-    assert run("ailrs.py", "--iters", 3, "--out", whole, *common).returncode == 0
-    assert run("ailrs.py", "--iters", 1, "--out", part, *common).returncode == 0
+    assert run_here("ailrs.py", "--iters", 3, "--out", whole, *common).returncode == 0
+    assert run_here("ailrs.py", "--iters", 1, "--out", part, *common).returncode == 0
     demos.unlink()                                   # the run folder keeps its own copy
-    r = run("ailrs.py", "--resume", part, "--iters", 3)
+    r = run_here("ailrs.py", "--resume", part, "--iters", 3)
     assert r.returncode == 0, r.stderr
     for key in ("theta", "mu", "sigma"):
         np.testing.assert_array_equal(np.load(part / "policy.npz")[key],
                                       np.load(whole / "policy.npz")[key])
-    assert run("ailrs.py", "--eval", part).returncode == 0
+    assert run_here("ailrs.py", "--eval", part).returncode == 0
 
 
 def test_demonstrations_recorded_for_another_sensor_say_which_flag_fixes_it(tmp_path):
     demos = tmp_path / "demos.npz"
-    assert run("expert.py", "--episodes", 1, "--out", demos).returncode == 0   # 32 rays
-    r = run("ailrs.py", "--demos", demos, "--out", tmp_path / "x", *TINY)
+    assert run_here("expert.py", "--episodes", 1, "--out", demos).returncode == 0   # 32 rays
+    r = run_here("ailrs.py", "--demos", demos, "--out", tmp_path / "x", *TINY)
     assert_one_line(r, 2, "n_rays=32", "n_rays=8", "--n-rays 8", "--n-rays 32")
 
 
@@ -602,7 +625,7 @@ def test_atomic_writes_refuse_what_is_not_a_regular_file(tmp_path):
         assert caught.value.filename == str(path)
     assert fifo.is_fifo() and link.is_symlink() and target.read_text() == "theirs"
     for path in (fifo, link):
-        assert_one_line(run("expert.py", "--episodes", 1, "--out", path), 2, str(path),
+        assert_one_line(run_here("expert.py", "--episodes", 1, "--out", path), 2, str(path),
                         "not a regular file")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fifo", "link", "target"]
 
@@ -642,13 +665,13 @@ def test_out_refuses_a_folder_that_holds_anything_but_a_run(tmp_path, run_copy):
     (theirs / "results.json").write_text("{}")
     for folder, shown in ((mine, "demos.npz"), (theirs, "notes.txt")):
         before = snapshot(folder)
-        assert_one_line(run("ailrs.py", "--out", folder, *TINY), 2, str(folder), shown,
+        assert_one_line(run_here("ailrs.py", "--out", folder, *TINY), 2, str(folder), shown,
                         "not a run's")
         assert snapshot(folder) == before
     # A run of ours that stopped before its first checkpoint may start again.
     for name in ("state.npz", "policy.npz", "results.json"):
         (run_copy / name).unlink()
-    r = run("ailrs.py", "--iters", 1, "--workers", 1, "--out", run_copy, *TINY)
+    r = run_here("ailrs.py", "--iters", 1, "--workers", 1, "--out", run_copy, *TINY)
     assert r.returncode == 0, r.stderr
     assert ailrs.load_state(run_copy / "state.npz").iteration == 1
 
@@ -682,7 +705,7 @@ def test_a_second_writer_gets_one_line_naming_the_owner(run_copy, tmp_path):
         for script, *args in (["ailrs.py", "--resume", run_copy, "--iters", 3],
                               ["ailrs.py", "--eval", run_copy], ["ailrs.py", "--out", new, *TINY],
                               ["expert.py", "--episodes", 1, "--out", demos]):
-            assert_one_line(run(script, *args), 1, "being written by process", str(owner.pid))
+            assert_one_line(run_here(script, *args), 1, "being written by process", str(owner.pid))
     finally:
         owner.kill()
         owner.wait()
@@ -695,7 +718,7 @@ def test_a_second_writer_gets_one_line_naming_the_owner(run_copy, tmp_path):
     assert not demos.exists()
     # The owner is dead: its lock file is stale, taken over, and gone after the run.
     (run_copy / ailrs.LOCK_FILE).write_text(f"{owner.pid} (ailrs.py)\n")
-    r = run("ailrs.py", "--eval", run_copy)
+    r = run_here("ailrs.py", "--eval", run_copy)
     assert r.returncode == 0, r.stderr
     assert not (run_copy / ailrs.LOCK_FILE).exists()
 
@@ -729,16 +752,16 @@ def test_eval_refuses_demonstrations_the_run_did_not_train_on(run_copy):
     env = Highway(**TINY_HIGHWAY)
     save(run_copy / "demos.npz", record(env, Expert.for_env(env), 2, 123))
     before = snapshot(run_copy)
-    assert_one_line(run("ailrs.py", "--eval", run_copy), 2, "demos.npz",
+    assert_one_line(run_here("ailrs.py", "--eval", run_copy), 2, "demos.npz",
                     "not the demonstrations the run trained on")
     assert snapshot(run_copy) == before
 
 
 def test_workers_from_a_bigger_machine_are_clamped(run_copy):
     edit_config(run_copy, workers=100 * (os.cpu_count() or 1))
-    r = run("ailrs.py", "--watch", run_copy, "--fps", 0)
+    r = run_here("ailrs.py", "--watch", run_copy, "--fps", 0)
     assert r.returncode == 0, r.stderr
-    r = run("ailrs.py", "--resume", run_copy, "--iters", 3, "--workers", 1)
+    r = run_here("ailrs.py", "--resume", run_copy, "--iters", 3, "--workers", 1)
     assert r.returncode == 0, r.stderr
 
 
@@ -782,7 +805,7 @@ def test_every_field_of_a_loaded_file_is_checked_before_anything_is_written(run_
     edit(run_copy)
     before = snapshot(run_copy)
     args = [mode, run_copy] + (["--iters", 3] if mode == "--resume" else [])
-    assert_one_line(run("ailrs.py", *args), 2, *words)
+    assert_one_line(run_here("ailrs.py", *args), 2, *words)
     assert snapshot(run_copy) == before
 
 

@@ -1,0 +1,162 @@
+"""Run one of the project's command lines inside the test process, as `python SCRIPT ARGS`
+would run it, for the many cases where a process of its own is not the point (a bad flag, a
+refused folder, a damaged file): it saves the interpreter's start and the imports, about 0.7 s
+of CPU a run.
+
+`run_here(script, *args, cwd=...)` executes the script's own `if __name__ == "__main__":` block
+(read from the file, so it is always the real entry point and its error handling) in the
+module's namespace, with sys.argv, the working folder, fds 1 and 2 (sys.stdout and sys.stderr
+on them, as a child's pipes), Python's default warning filters, the umask and the signal
+handlers of a fresh process, all restored afterwards; it returns what `subprocess.run(...,
+capture_output=True, text=True)` returns, the exit code decoded from SystemExit as the
+interpreter does. It is bounded like a subprocess: a run longer than `timeout` is interrupted
+(SIGALRM) and raises subprocess.TimeoutExpired. A run that starts a process of its own (a
+worker pool) fails: keep those in a subprocess.
+
+What needs a process of its own stays one: signals, killed workers or parents, an output
+encoding, a stand-in pymunk on the path, checks made at import time.
+"""
+
+import ast
+import contextlib
+import functools
+import importlib
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import traceback
+import warnings
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)
+
+
+@functools.cache
+def entry_point(script):
+    """The compiled body of `script`'s `if __name__ == "__main__":` block (the file's last
+    top-level statement; parsed alone, the whole file would take longer than most runs)."""
+    path = ROOT / script
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    starts = [i for i, line in enumerate(lines) if line.startswith("if __name__ ==")]
+    assert len(starts) == 1, f"{script}: no single `if __name__ == ...` block"
+    tree = ast.parse("".join(lines[starts[0]:]), str(path))
+    assert len(tree.body) == 1 and ast.unparse(tree.body[0].test) == "__name__ == '__main__'", \
+        f"{script}: its `if __name__ == '__main__':` block is not the last statement"
+    body = ast.Module(body=tree.body[0].body, type_ignores=[])
+    ast.increment_lineno(body, starts[0])           # tracebacks name the file's own lines
+    return compile(body, str(path), "exec")
+
+
+class _Hung(BaseException):
+    """Raised by SIGALRM in a run past its timeout (a BaseException: no `except Exception` of
+    the code under test may swallow it)."""
+
+
+def _exit_code(code, stderr):
+    """The exit status of `raise SystemExit(code)`, as the interpreter makes it."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    print(code, file=stderr)
+    return 1
+
+
+def _show_on_stderr(message, category, filename, lineno, file=None, line=None):
+    sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
+@contextlib.contextmanager
+def _fresh_process_state(argv, cwd):
+    """sys.argv, the working folder, the umask, the signal handlers and the warning filters of
+    a fresh `python SCRIPT` for the duration of the block."""
+    saved_argv, saved_cwd = sys.argv, os.getcwd()
+    umask = os.umask(0o022)
+    os.umask(umask)
+    handlers = {signum: signal.getsignal(signum) for signum in SIGNALS}
+    try:
+        sys.argv = list(argv)
+        os.chdir(cwd)
+        with warnings.catch_warnings():
+            # Python's filters when started without -W (pytest's are for its own tests): a
+            # warning the run emits goes to its stderr, as it would from a subprocess.
+            warnings.resetwarnings()
+            for category in (ResourceWarning, ImportWarning, PendingDeprecationWarning,
+                             DeprecationWarning):
+                warnings.simplefilter("ignore", category)
+            warnings.filterwarnings("default", category=DeprecationWarning,
+                                    module=Path(argv[0]).stem)     # the script, as __main__
+            warnings.showwarning = _show_on_stderr
+            yield
+    finally:
+        sys.argv = saved_argv
+        os.chdir(saved_cwd)
+        os.umask(umask)
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
+def _captured_fds(outcome):
+    """fds 1 and 2 (and sys.stdout, sys.stderr on them) into files; their text goes to
+    outcome["stdout"] and outcome["stderr"] at the end."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved_streams = sys.stdout, sys.stderr
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        saved_fds = os.dup(1), os.dup(2)
+        try:
+            os.dup2(out.fileno(), 1)
+            os.dup2(err.fileno(), 2)
+            sys.stdout = open(1, "w", encoding="utf-8", closefd=False)
+            sys.stderr = open(2, "w", encoding="utf-8", errors="backslashreplace", closefd=False,
+                              buffering=1)
+            yield
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                stream.flush()
+            sys.stdout, sys.stderr = saved_streams
+            for fd, saved in zip((1, 2), saved_fds):
+                os.dup2(saved, fd)
+                os.close(saved)
+            for name, file in (("stdout", out), ("stderr", err)):
+                file.seek(0)
+                outcome[name] = file.read().decode("utf-8", "replace")
+
+
+def run_here(script, *args, cwd=ROOT, timeout=120):
+    """`python ROOT/script args` in this process (see the module's docstring): a
+    subprocess.CompletedProcess with returncode, stdout and stderr."""
+    assert multiprocessing.active_children() == [], "a process left by an earlier test"
+    module = importlib.import_module(Path(script).stem)
+    argv = [str(ROOT / script), *map(str, args)]
+    outcome = {}
+
+    def hung(signum, frame):
+        raise _Hung
+
+    try:
+        with _fresh_process_state(argv, cwd), _captured_fds(outcome):
+            signal.signal(signal.SIGALRM, hung)
+            signal.setitimer(signal.ITIMER_REAL, timeout)
+            try:
+                exec(entry_point(script), vars(module))
+                code = 0
+            except SystemExit as stop:
+                code = _exit_code(stop.code, sys.stderr)
+            except Exception:             # what the interpreter prints, and its exit status
+                traceback.print_exc()
+                code = 1
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+    except _Hung:
+        raise subprocess.TimeoutExpired(argv, timeout, outcome.get("stdout"),
+                                        outcome.get("stderr")) from None
+    started = multiprocessing.active_children()
+    assert started == [], f"{script} {args} started {started}: run it in a subprocess"
+    return subprocess.CompletedProcess([sys.executable, *argv], code, outcome["stdout"],
+                                       outcome["stderr"])
