@@ -346,9 +346,12 @@ def run_checks(chosen, repo, verbose=False):
         (scratch / "pytest.ini").write_text("[pytest]\n")
         environment = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [str(graded), str(scratch / "tests")]), **{REPO_VARIABLE: str(graded)})
+        # Unless pytest's output is shown (--verbose), its tracebacks are not printed: only
+        # the outcome of each test is read, and formatting a failing copy's tracebacks took
+        # most of its check (4 of 5 s for 32 failures).
         command = [sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider",
                    "-p", "exercises", "-c", str(scratch / "pytest.ini"),
-                   "--rootdir", str(scratch), *nodes]
+                   "--rootdir", str(scratch), *([] if verbose else ["--tb=no"]), *nodes]
         result = subprocess.run(command, cwd=scratch, env=environment, capture_output=True,
                                 text=True, timeout=600)
     if verbose:
