@@ -491,12 +491,12 @@ def test_a_fresh_student_copy_holds_no_complete_answer(tmp_path):
     texts = {p.relative_to(folder).as_posix(): p.read_text(encoding="utf-8") for p in files}
     answers = answers_to_look_for()
     assert len(answers) >= 2 * len(CORRECT) + 2
+    lines_of = {name: code_lines(text) for name, text in texts.items()}   # once a file
+    lines_of = {name: (set(lines), "".join(lines)) for name, lines in lines_of.items()}
     for where, code in answers.items():
         wanted = code_lines(code)
         assert wanted, where
-        for name, text in texts.items():
-            have = set(code_lines(text))
-            flat = "".join(code_lines(text))
+        for name, (have, flat) in lines_of.items():
             # the answer as one block, or every one of its lines anywhere in one file
             assert "".join(wanted) not in flat, (where, name)
             assert not set(wanted) <= have, (where, name, [w for w in wanted if w in have])
