@@ -1,5 +1,6 @@
 """`python ailrs.py` end to end on a tiny budget: run folder, resume, workers, bad input (Ctrl-C
-and SIGTERM during training: test_faults.py)."""
+and SIGTERM during training: test_faults.py). The run every test reads, the 2 workers' run and
+--help start `python ailrs.py`; the others run its entry point in this process (run_here)."""
 
 import json
 import subprocess
@@ -12,6 +13,7 @@ import pytest
 import ailrs
 from expert import Expert, record, save
 from highway import Highway
+from in_process import run_here
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-episodes", "2",
@@ -21,6 +23,10 @@ TINY = ["--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-e
 def run(*args, timeout=120):
     return subprocess.run([sys.executable, "ailrs.py", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
+
+
+def here(*args, timeout=120):
+    return run_here("ailrs.py", *args, timeout=timeout)
 
 
 def theta_of(folder):
@@ -79,9 +85,9 @@ def test_lane_changes_are_normalised_by_the_experts():
 def test_resume_equals_uninterrupted(tiny_run, tmp_path):
     folder, _ = tiny_run
     part = tmp_path / "part"
-    r = run("--iters", "1", "--workers", "1", "--out", str(part), *TINY)
+    r = here("--iters", "1", "--workers", "1", "--out", str(part), *TINY)
     assert r.returncode == 0, r.stderr
-    r = run("--resume", str(part), "--iters", "3")
+    r = here("--resume", str(part), "--iters", "3")
     assert r.returncode == 0, r.stderr
     assert "resuming at iteration 1 of 3" in r.stdout
     np.testing.assert_array_equal(theta_of(part), theta_of(folder))
@@ -99,17 +105,17 @@ def test_workers_2_equals_workers_1(tiny_run, tmp_path):
 
 def test_eval_and_watch_a_saved_run(tiny_run):
     folder, _ = tiny_run
-    r = run("--eval", str(folder))
+    r = here("--eval", str(folder))
     assert r.returncode == 0, r.stderr
     assert "agreement" in r.stdout and "ailrs" in r.stdout
-    r = run("--watch", str(folder), "--fps", "0")
+    r = here("--watch", str(folder), "--fps", "0")
     assert r.returncode == 0, r.stderr
     assert "ailrs:" in r.stdout
 
 
 def test_reuse_demonstrations(tiny_run, tmp_path):
     folder, _ = tiny_run
-    r = run("--iters", "1", "--workers", "1", "--out", str(tmp_path / "reuse"),
+    r = here("--iters", "1", "--workers", "1", "--out", str(tmp_path / "reuse"),
             "--demos", str(folder / "demos.npz"), *TINY)
     assert r.returncode == 0, r.stderr
     assert "demonstrations: 2 episodes" in r.stdout
@@ -119,7 +125,7 @@ def test_mismatched_demonstrations(tmp_path):
     env = Highway(n_rays=16, vehicles=4, episode_seconds=2.0)
     path = tmp_path / "demos16.npz"
     save(path, record(env, Expert.for_env(env), 1, 0))
-    r = run("--iters", "1", "--out", str(tmp_path / "x"), "--demos", str(path), *TINY)
+    r = here("--iters", "1", "--out", str(tmp_path / "x"), "--demos", str(path), *TINY)
     assert r.returncode == 2 and "env in use" in r.stderr
 
 
@@ -130,13 +136,13 @@ def test_corrupt_policy_file(tiny_run, tmp_path):
     for name in ("config.json", "demos.npz"):
         (broken / name).write_bytes((folder / name).read_bytes())
     (broken / "policy.npz").write_bytes((folder / "policy.npz").read_bytes()[:100])
-    r = run("--eval", str(broken))
+    r = here("--eval", str(broken))
     assert r.returncode == 2 and "not a valid policy file" in r.stderr
 
 
 def test_a_used_run_folder_is_not_overwritten(tiny_run):
     folder, _ = tiny_run
-    r = run("--iters", "1", "--out", str(folder), *TINY)
+    r = here("--iters", "1", "--out", str(folder), *TINY)
     assert r.returncode == 2 and "--resume" in r.stderr
 
 
