@@ -12,6 +12,7 @@ import pytest
 import expert
 from expert import DEMOS_FORMAT, METRICS, Expert, keep_lane, load, record, save
 from highway import ACCELERATE, DECELERATE, KEEP, LEFT, RIGHT, Highway
+from in_process import run_here
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -319,6 +320,11 @@ def run_cli(*args):
                           text=True, timeout=120)
 
 
+def run_cli_here(*args):
+    """As run_cli, in this process (its output, exit code and one-line errors alike)."""
+    return run_here("expert.py", *args)
+
+
 def test_cli_records_with_progress(tmp_path):
     out = tmp_path / "d.npz"
     r = run_cli("--episodes", "2", "--out", str(out), "--seed", "3")
@@ -334,16 +340,16 @@ def test_cli_records_with_progress(tmp_path):
     (["--episodes", "two"], "not a whole number"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(args, match):
-    r = run_cli(*args)
+    r = run_cli_here(*args)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and match in r.stderr
 
 
 def test_cli_out_is_a_folder(tmp_path):
-    r = run_cli("--episodes", "1", "--out", str(tmp_path))
+    r = run_cli_here("--episodes", "1", "--out", str(tmp_path))
     assert r.returncode == 2 and "is a folder; give a file name" in r.stderr
 
 
 def test_cli_watch():
-    r = run_cli("--watch", "--fps", "0")
+    r = run_cli_here("--watch", "--fps", "0")
     assert r.returncode == 0 and "expert:" in r.stdout and "E" in r.stdout
