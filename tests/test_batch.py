@@ -7,33 +7,21 @@ import numpy as np
 import pytest
 
 import ailrs
+from drives import SEEDS, default_drives, drives
 from highway import CAR_LENGTH, CAR_WIDTH, CONTACT_RADIUS, Highway, HighwayBatch
 from wrappers import OneByOne
-
-SEEDS = list(range(40, 64))
-
-
-def single_episode(config, seed, actions_rng):
-    """Every step's (obs, reward, terminated, truncated, info) of one Highway episode."""
-    env = Highway(**config)
-    obs, info = env.reset(seed=seed)
-    steps = [(obs, 0.0, False, False, info)]
-    done = False
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(int(actions_rng.integers(5)))
-        steps.append((obs, reward, terminated, truncated, info))
-        done = terminated or truncated
-    return steps
 
 
 @pytest.mark.parametrize("config, collisions", [
     (dict(), 0),                                                             # the defaults
-    (dict(n_rays=16, vehicles=36, lanes=3, traffic_kmh=(60.0, 120.0)), 2),  # dense: crashes
+    # dense: crashes, all four within its first 13 s (a 40 s episode costs twice the stepping
+    # and crashes no more; vehicles are recycled, and find no free lane, from the start)
+    (dict(n_rays=16, vehicles=36, lanes=3, traffic_kmh=(60.0, 120.0), episode_seconds=20.0), 2),
 ])
 def test_each_episode_of_a_batch_is_the_single_env_bit_for_bit(config, collisions):
+    # The single env's episodes of the defaults are shared with test_highway.py's fuzz.
+    expected = default_drives() if config == {} else drives(config)
     rngs = [np.random.default_rng(1000 + seed) for seed in SEEDS]
-    expected = [single_episode(config, seed, np.random.default_rng(1000 + seed))
-                for seed in SEEDS]
     batch = HighwayBatch(len(SEEDS), **config)
     obs, info = batch.reset(seeds=SEEDS)
     t = 0

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import highway
+from drives import default_drives
 from highway import (ACCELERATE, ACTION_NAMES, CAR_LENGTH, DECELERATE, KEEP, KMH, LEFT, RIGHT,
                      Highway, idm_acceleration)
 
@@ -399,17 +400,25 @@ def drive_randomly(env, seed, rng):
         obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
         steps += 1
         done = terminated or truncated
-        assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
-        assert math.isfinite(reward)
-        assert all(math.isfinite(float(v)) for v in info.values())
+        check_step(obs, reward, info)
     return steps
 
 
+def check_step(obs, reward, info):
+    assert np.all(np.isfinite(obs)) and np.all((obs >= 0.0) & (obs <= 1.0))
+    assert math.isfinite(reward)
+    assert all(math.isfinite(float(v)) for v in info.values())
+
+
 def test_fuzz_random_actions_many_seeds():
+    # The defaults' 30 random drives are test_batch.py's too (made once): every step checked.
+    steps = 0
+    for episode in default_drives():
+        for obs, reward, terminated, truncated, info in episode:
+            check_step(obs, reward, info)
+        steps += len(episode) - 1
+    assert len(default_drives()) >= 30 and steps >= 1500
     rng = np.random.default_rng(123)
-    env = Highway()
-    steps = sum(drive_randomly(env, seed, rng) for seed in range(30))
-    assert steps >= 1500
     # and more on other configurations
     for config in (dict(lanes=2, vehicles=12), dict(lanes=6, vehicles=40, n_rays=16)):
         env = Highway(**config)
