@@ -5,13 +5,15 @@ of CPU a run.
 
 `run_here(script, *args, cwd=...)` executes the script's own `if __name__ == "__main__":` block
 (read from the file, so it is always the real entry point and its error handling) in the
-module's namespace, with sys.argv, the working folder, fds 1 and 2 (sys.stdout and sys.stderr
-on them, as a child's pipes), Python's default warning filters, the umask and the signal
-handlers of a fresh process, all restored afterwards; it returns what `subprocess.run(...,
-capture_output=True, text=True)` returns, the exit code decoded from SystemExit as the
-interpreter does. It is bounded like a subprocess: a run longer than `timeout` is interrupted
-(SIGALRM) and raises subprocess.TimeoutExpired. A run that starts a process of its own (a
-worker pool) fails: keep those in a subprocess.
+module's namespace, with the sys.argv and working folder of `python SCRIPT ARGS`, fds 1 and 2
+(and sys.stdout, sys.stderr on them) captured as a child's pipes are, and Python's default
+warning filters (a warning shows on the run's stderr, not in pytest's summary); sys.argv, the
+folder, the fds, the umask and the signal handlers are put back afterwards. It returns what
+`subprocess.run(..., capture_output=True, text=True)` returns, the exit code decoded from
+SystemExit as the interpreter does (an uncaught exception: its traceback on stderr, exit 1). It
+is bounded like a subprocess: a run longer than `timeout` is interrupted (SIGALRM) and raises
+subprocess.TimeoutExpired. A run that starts a process of its own (a worker pool) fails: keep
+those in a subprocess.
 
 What needs a process of its own stays one: signals, killed workers or parents, an output
 encoding, a stand-in pymunk on the path, checks made at import time.
@@ -131,7 +133,7 @@ def _captured_fds(outcome):
 def run_here(script, *args, cwd=ROOT, timeout=120):
     """`python ROOT/script args` in this process (see the module's docstring): a
     subprocess.CompletedProcess with returncode, stdout and stderr."""
-    assert multiprocessing.active_children() == [], "a process left by an earlier test"
+    before = set(multiprocessing.active_children())
     module = importlib.import_module(Path(script).stem)
     argv = [str(ROOT / script), *map(str, args)]
     outcome = {}
@@ -156,7 +158,7 @@ def run_here(script, *args, cwd=ROOT, timeout=120):
     except _Hung:
         raise subprocess.TimeoutExpired(argv, timeout, outcome.get("stdout"),
                                         outcome.get("stderr")) from None
-    started = multiprocessing.active_children()
-    assert started == [], f"{script} {args} started {started}: run it in a subprocess"
+    started = set(multiprocessing.active_children()) - before
+    assert not started, f"{script} {args} started {started}: run it in a subprocess"
     return subprocess.CompletedProcess([sys.executable, *argv], code, outcome["stdout"],
                                        outcome["stderr"])

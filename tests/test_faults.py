@@ -27,6 +27,7 @@ import pytest
 
 import ailrs
 import expert
+import highway
 from expert import Expert, record, save
 from highway import Highway
 from in_process import run_here
@@ -181,6 +182,26 @@ def test_a_run_in_this_process_is_the_scripts_own_run(tmp_path, script, args):
     here, there = run_here(script, *args), run(script, *args)
     assert (here.returncode, here.stdout, here.stderr) == \
         (there.returncode, there.stdout, there.stderr)
+
+
+def test_a_run_in_this_process_is_bounded_and_shows_its_warnings(monkeypatch):
+    # As from a subprocess: a run past its timeout raises TimeoutExpired (and leaves this
+    # process as it was), and a warning goes to the run's stderr, where one-line checks see it.
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)
+    before = [signal.getsignal(s) for s in signals], os.getcwd(), sys.argv, sys.stdout
+    started = time.monotonic()
+    with pytest.raises(subprocess.TimeoutExpired):
+        run_here("highway.py", "--seconds", 600, "--fps", 20, timeout=0.5, cwd="/")
+    assert time.monotonic() - started < 30
+    assert ([signal.getsignal(s) for s in signals], os.getcwd(), sys.argv, sys.stdout) == before
+
+    def warns(argv):
+        import warnings
+        warnings.warn("overflow in exp", RuntimeWarning)
+        return 0
+    monkeypatch.setattr(highway, "main", warns)
+    r = run_here("highway.py")
+    assert r.returncode == 0 and "RuntimeWarning: overflow in exp" in r.stderr, r.stderr
 
 
 # ------------------------------------------------------------------ the file system: exit 1
