@@ -14,8 +14,8 @@ from wrappers import OneByOne
 
 @pytest.mark.parametrize("config, collisions", [
     (dict(), 0),                                                             # the defaults
-    # dense: crashes, all four within its first 13 s (a 40 s episode costs twice the stepping
-    # and crashes no more; vehicles are recycled, and find no free lane, from the start)
+    # dense: crashes, all five of these seeds' within the first 13 s (40 s episodes cost twice
+    # the stepping and crash no more; vehicles are recycled, or find no free lane, throughout)
     (dict(n_rays=16, vehicles=36, lanes=3, traffic_kmh=(60.0, 120.0), episode_seconds=20.0), 2),
 ])
 def test_each_episode_of_a_batch_is_the_single_env_bit_for_bit(config, collisions):
