@@ -3,11 +3,11 @@ would run it, for the many cases where a process of its own is not the point (a 
 refused folder, a damaged file): it saves the interpreter's start and the imports, about 0.7 s
 of CPU a run.
 
-`run_here(script, *args, cwd=...)` executes the script's own `if __name__ == "__main__":` block
-(read from the file, so it is always the real entry point and its error handling) in the
-module's namespace, with the sys.argv and working folder of `python SCRIPT ARGS`, fds 1 and 2
-(and sys.stdout, sys.stderr on them) captured as a child's pipes are, and Python's default
-warning filters (a warning shows on the run's stderr, not in pytest's summary); sys.argv, the
+`run_here(script, *args, cwd=...)` makes the call the script's own `if __name__ == "__main__":`
+block makes (`ENTRY_POINTS`, checked against the file's block, so it is always the real entry
+point and its error handling), with the sys.argv and working folder of `python SCRIPT ARGS`,
+fds 1 and 2 (and sys.stdout, sys.stderr on them) captured as a child's pipes are, and Python's
+default warning filters (a warning shows on the run's stderr, not in pytest's summary); sys.argv, the
 folder, the fds, the umask and the signal handlers are put back afterwards. It returns what
 `subprocess.run(..., capture_output=True, text=True)` returns, the exit code decoded from
 SystemExit as the interpreter does (an uncaught exception: its traceback on stderr, exit 1). It
@@ -37,20 +37,30 @@ ROOT = Path(__file__).resolve().parent.parent
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)
 
 
+# What each script's `if __name__ == "__main__":` block says, and the same call made here.
+ENTRY_POINTS = {
+    "ailrs.py": ("raise SystemExit(main())", lambda module: module.main()),
+    "expert.py": ("raise SystemExit(run_command_line('expert.py', main))",
+                  lambda module: module.run_command_line("expert.py", module.main)),
+    "highway.py": ("raise SystemExit(run_command_line('highway.py', main))",
+                   lambda module: module.run_command_line("highway.py", module.main)),
+}
+
+
 @functools.cache
 def entry_point(script):
-    """The compiled body of `script`'s `if __name__ == "__main__":` block (the file's last
-    top-level statement; parsed alone, the whole file would take longer than most runs)."""
-    path = ROOT / script
-    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    """The call `script`'s `if __name__ == "__main__":` block makes, as a function of its
+    module; the block (the file's last top-level statement) must say exactly that."""
+    said, call = ENTRY_POINTS[script]
+    lines = (ROOT / script).read_text(encoding="utf-8").splitlines(keepends=True)
     starts = [i for i, line in enumerate(lines) if line.startswith("if __name__ ==")]
     assert len(starts) == 1, f"{script}: no single `if __name__ == ...` block"
-    tree = ast.parse("".join(lines[starts[0]:]), str(path))
-    assert len(tree.body) == 1 and ast.unparse(tree.body[0].test) == "__name__ == '__main__'", \
+    block = ast.parse("".join(lines[starts[0]:])).body
+    assert len(block) == 1 and ast.unparse(block[0].test) == "__name__ == '__main__'", \
         f"{script}: its `if __name__ == '__main__':` block is not the last statement"
-    body = ast.Module(body=tree.body[0].body, type_ignores=[])
-    ast.increment_lineno(body, starts[0])           # tracebacks name the file's own lines
-    return compile(body, str(path), "exec")
+    assert [ast.unparse(node) for node in block[0].body] == [said], \
+        f"{script}: its `if __name__ == '__main__':` block no longer says {said!r}"
+    return call
 
 
 class _Hung(BaseException):
@@ -146,8 +156,7 @@ def run_here(script, *args, cwd=ROOT, timeout=120):
             signal.signal(signal.SIGALRM, hung)
             signal.setitimer(signal.ITIMER_REAL, timeout)
             try:
-                exec(entry_point(script), vars(module))
-                code = 0
+                raise SystemExit(entry_point(script)(module))
             except SystemExit as stop:
                 code = _exit_code(stop.code, sys.stderr)
             except Exception:             # what the interpreter prints, and its exit status
