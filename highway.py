@@ -48,8 +48,9 @@ Observation: float32 vector of ``n_rays + 6`` values, each in [0, 1]::
     n_rays + 4    forward vehicle speed / speed_max_kmh, 1 if none within range
     n_rays + 5    own speed / speed_max_kmh
 
-The lanes are the lanes that hold the ego's centre. Warnings and the forward vehicle come from
-the simulator's state (the paper's simulator provides them the same way); the rest is LIDAR.
+The lanes are the lanes that hold the ego's centre. The warnings, the forward vehicle and the
+own speed come from the simulator's state (the paper's simulator provides them the same way);
+the rest is LIDAR.
 
 Reward (for evaluation only; imitation never sees it), per decision step::
 
@@ -90,9 +91,9 @@ Where each part is: a decision step is `HighwayBatch.step`: its actions are chec
                                    second (_traffic_lane_changes, _mobil_gain)
     3. the physics substeps        _physics (IDM: idm_acceleration; the lane-change manoeuvre:
                                    _physics_substep, _lateral_position, smoothstep; collisions:
-                                   pymunk, see PymunkWorld); it also counts the overtakes
-    4. the outcome                 _outcome (the lane-change count; the reward: _reward_terms;
-                                   termination)
+                                   pymunk, see PymunkWorld); it also finds the vehicles passed
+    4. the outcome                 _outcome (the counters: lane changes, overtakes; the reward:
+                                   _reward_terms; termination)
     5. the observation             _observations (the LIDAR: lidar.py), then the info (_info)
 
 Run ``python highway.py`` to watch a short drive in the terminal.
