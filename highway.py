@@ -374,8 +374,6 @@ class HighwayBatch:
                        + self.lidar.max_range + 1000.0)
         self.world = PymunkWorld(B, self.n_vehicles, self.lanes * self.lane_width, rail_length,
                                  self.dt)
-        self.spaces, self.bodies, self.shapes = (self.world.spaces, self.world.bodies,
-                                                 self.world.shapes)
 
     @property
     def set_speed(self):
@@ -852,7 +850,7 @@ class HighwayBatch:
         docstring): a LIDAR scan in each episode's own space, then the six extras."""
         obs = np.empty((len(episodes),) + self.observation_space.shape, dtype=np.float32)
         r = self.lidar.max_range
-        ranges = self.lidar.scan_many([self.spaces[b] for b in episodes],
+        ranges = self.lidar.scan_many([self.world.spaces[b] for b in episodes],
                                       np.stack([self.x[episodes, 0], self.y[episodes, 0]], axis=1),
                                       self.heading[episodes, 0], exclude=CAT_EGO)
         obs[:, :-6] = ranges / r
@@ -1149,7 +1147,8 @@ class Highway:
         self.substeps, self.dt, self.max_steps = batch.substeps, batch.dt, batch.max_steps
         self.v_min, self.v_max, self.lidar = batch.v_min, batch.v_max, batch.lidar
         self.action_space, self.observation_space = batch.action_space, batch.observation_space
-        self.space, self.bodies, self.shapes = batch.spaces[0], batch.bodies[0], batch.shapes[0]
+        world = batch.world
+        self.space, self.bodies, self.shapes = world.spaces[0], world.bodies[0], world.shapes[0]
 
     @property
     def np_random(self):
