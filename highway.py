@@ -512,8 +512,9 @@ class HighwayBatch:
     # ------------------------------------------------------------------ whole episodes
     def run_episodes(self, act, seeds, max_steps=None):
         """Episode b from ``seeds[b]`` for every b, stepped in lockstep until each has ended or
-        taken ``max_steps`` steps: the one batched episode loop (training's rollouts, DAgger,
-        evaluation and the expert's recordings all run through it).
+        taken ``max_steps`` steps: the one batched episode loop (training's rollouts, DAgger and
+        evaluation run through it; the expert's recordings go one episode at a time, as
+        `expert.record` reports each episode as it ends).
 
         ``act(observations (B, n_obs) float32, running (B,) bool) -> actions (B,)`` decides
         each step; the actions of episodes not running are ignored. Returns ``(observations
