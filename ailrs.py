@@ -2090,8 +2090,8 @@ def check_new_run_folder(folder):
 
 def plan_resume(folder, given, demos_path):
     """A run to continue, checked whole before anything in its folder changes: its config,
-    its checkpoint, the demonstrations it trained on, and that the folder can be written."""
-    _check_folder(folder, writable=False)
+    its checkpoint and the demonstrations it trained on. It runs inside `run_folder_lock`,
+    which has checked that the folder exists and can be written."""
     config = read_config(folder)
     # The run's hyperparameters are kept; only how long and on how many cores may change.
     changed = sorted(set(given) - {"iters", "workers"})
@@ -2128,7 +2128,6 @@ def plan_resume(folder, given, demos_path):
     progress = os.path.join(folder, "progress.csv")
     if os.path.exists(progress) and not os.path.isfile(progress):
         raise IsADirectoryError(errno.EISDIR, "is not a file", progress)
-    _check_folder(folder, writable=True)
     return Run(config, folder, demos, state)
 
 
@@ -2271,8 +2270,8 @@ def run_folder_lock(folder):
 
 
 def evaluate_run(folder):
-    """--eval: the comparison again for a saved run (its policy.npz and demos.npz)."""
-    _check_folder(folder, writable=False)
+    """--eval: the comparison again for a saved run (its policy.npz and demos.npz), inside
+    `run_folder_lock`, which has checked that the folder exists and can be written."""
     config = read_config(folder)
     policy, _, iteration = _policy_for(folder, config)
     demos = _load_demos(os.path.join(folder, "demos.npz"), config)
@@ -2283,7 +2282,6 @@ def evaluate_run(folder):
             raise ValueError(f"{folder}: demos.npz are not the demonstrations the run trained "
                              "on (state.npz pins them by digest); BC would be fitted on others")
         history = state.history[:iteration]
-    _check_folder(folder, writable=True)
     run_evaluation(config, folder, policy, demos, history, iteration)
     return 0
 
