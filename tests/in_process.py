@@ -156,7 +156,7 @@ def run_here(script, *args, cwd=ROOT, timeout=120):
             signal.signal(signal.SIGALRM, hung)
             signal.setitimer(signal.ITIMER_REAL, timeout)
             try:
-                raise SystemExit(entry_point(script)(module))
+                code = _exit_code(entry_point(script)(module), sys.stderr)   # its return value
             except SystemExit as stop:
                 code = _exit_code(stop.code, sys.stderr)
             except Exception:             # what the interpreter prints, and its exit status
