@@ -1291,7 +1291,7 @@ def rollout_batch(batch, policies, *, seeds, max_steps=None):
     weights = np.stack([policy._weights for policy in policies])    # (B, p, n)
     offsets = np.stack([policy._offset for policy in policies])     # (B, p)
 
-    def act(obs, running):
+    def act(obs, running):   # every observation the episodes record passes through here
         obs = _check_array("an observation of the env",
                            np.asarray(obs, dtype=np.float64).reshape(len(policies), -1),
                            (len(policies), n))
@@ -1301,8 +1301,7 @@ def rollout_batch(batch, policies, *, seeds, max_steps=None):
         act, [None if seed is None else int(seed) for seed in seeds], max_steps)
     rollouts = []
     for b, length in enumerate(lengths):
-        observations = _check_array("an observation of the env",
-                                    np.asarray(states[b, :length], dtype=np.float64), (None, n))
+        observations = states[b, :length].astype(np.float64)   # checked by `act`
         rollouts.append(Rollout(observations, actions[b, :length].astype(np.int64),
                                 sum(float(reward) for reward in rewards[b, :length]), int(length),
                                 batch.info_of(b, infos[length - 1])))
