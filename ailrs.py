@@ -1575,6 +1575,14 @@ def make_highway(config, **kwargs):
     return Highway(**kwargs, **env_config(config))
 
 
+def record_demonstrations(config):
+    """The experiment's demonstrations: config.demo_episodes expert episodes on its highway,
+    episode i from env seed DEMO_SEED_BASE + i."""
+    from expert import Expert, record
+    env = make_highway(config)
+    return record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
+
+
 def highway_maker(config):
     """A picklable zero-argument maker of the experiment's highway, for `train`'s workers."""
     from highway import Highway
@@ -2224,7 +2232,7 @@ def experiment(run):
     """The whole of `python ailrs.py` for a checked Run: demonstrations, AILRS, BC, evaluation.
     Returns the exit code: 0, or 130 / 143 / 129 when Ctrl-C / SIGTERM / SIGHUP stopped
     training."""
-    from expert import Expert, record, save
+    from expert import save
     config, folder = run.config, run.folder
     _write_text(os.path.join(folder, "config.json"),
                 json.dumps(dataclasses.asdict(config), indent=2) + "\n")
@@ -2232,8 +2240,7 @@ def experiment(run):
     demos = run.demos
     if demos is None:
         started = time.perf_counter()
-        env = make_highway(config)
-        demos = record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
+        demos = record_demonstrations(config)
         print(f"demonstrations: recorded {len(demos)} expert episodes, {len(demos.actions)} "
               f"pairs, in {time.perf_counter() - started:.1f} s")
     else:

@@ -171,13 +171,13 @@ SWEEPS = {
 def _sweep_one(job):
     """Train one setting at one seed; evaluate theta_t every `every` iterations."""
     import ailrs
-    from expert import Expert, record
+    from expert import Expert
 
     settings, seed, iters, every, episodes = job
     config = ailrs.Config(**dict(settings, seed=seed, iters=iters))
     env = ailrs.make_highway(config)
     expert = Expert.for_env(env)
-    demos = record(env, expert, config.demo_episodes, ailrs.DEMO_SEED_BASE)
+    demos = ailrs.record_demonstrations(config)
     curve = []
 
     def callback(state, record):
@@ -223,12 +223,12 @@ def dagger(rounds=8, episodes=20):
     """How far the linear policy class can agree with the expert on its own states
     (`ailrs.dagger`), each round's policy evaluated on held-out episodes."""
     import ailrs
-    from expert import Expert, record
+    from expert import Expert
 
     config = ailrs.Config()
     env = ailrs.make_highway(config)
     expert = Expert.for_env(env)
-    demos = record(env, expert, config.demo_episodes, ailrs.DEMO_SEED_BASE)
+    demos = ailrs.record_demonstrations(config)
     print(f"DAgger on the experiment's highway ({config.n_rays} rays), {episodes} held-out "
           "episodes a round")
     policies, pairs = ailrs.dagger(env, ailrs.expert_oracle(expert), demos, rounds=rounds,

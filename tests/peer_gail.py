@@ -47,7 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # the project's modules
 
 import ailrs  # noqa: E402
-from expert import Expert, record  # noqa: E402
+from expert import Expert  # noqa: E402
 from highway import HighwayBatch, Terminated, run_command_line  # noqa: E402
 
 BUDGETS = (50_000, 100_000, 200_000, 500_000, 1_000_000)
@@ -58,12 +58,6 @@ N_ENVS = 8
 PPO_SETTINGS = dict(batch_size=64, ent_coef=0.0, learning_rate=0.0004, gamma=0.95, n_epochs=5)
 GAIL_SETTINGS = dict(demo_batch_size=1024, gen_replay_buffer_capacity=512,
                      n_disc_updates_per_round=8)
-
-
-def demonstrations(config):
-    """The experiment's demonstrations, recorded as `ailrs.experiment` records them."""
-    env = ailrs.make_highway(config)
-    return record(env, Expert.for_env(env), config.demo_episodes, ailrs.DEMO_SEED_BASE)
 
 
 class Clock:
@@ -341,7 +335,7 @@ def main(argv=None):
             parser.exit(2, f"peer_gail.py: error: GAIL needs the peer's packages ({error.name} "
                            f"is missing): {PEER} (in a separate venv; see the docstring)\n")
     config = ailrs.Config()
-    demos = demonstrations(config)
+    demos = ailrs.record_demonstrations(config)   # as python ailrs.py records them
     print(f"demonstrations: {len(demos)} expert episodes, {len(demos.actions)} pairs, sha256 "
           f"{ailrs.demos_digest(demos)[:16]}; {config.n_rays} rays, {config.vehicles} vehicles, "
           f"{config.episode_seconds:g} s; scored on {config.eval_episodes} held-out episodes",
