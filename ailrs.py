@@ -506,7 +506,6 @@ import multiprocessing.connection  # noqa: E402
 import os              # noqa: E402
 import pickle          # noqa: E402
 import signal          # noqa: E402
-import sys             # noqa: E402
 import threading       # noqa: E402
 import time            # noqa: E402
 import zipfile         # noqa: E402
