@@ -12,14 +12,14 @@ from highway import Highway
 SEEDS = list(range(40, 70))
 
 
-def drives(config, seeds=SEEDS):
+def drives(config, seeds=SEEDS, action_seed_base=1000):
     """[every step's (obs, reward, terminated, truncated, info) of each seed's episode], on one
     Highway(**config) reset for each seed in turn, the first step being the reset's (obs, 0.0,
-    False, False, info); the actions drawn from np.random.default_rng(1000 + seed)."""
+    False, False, info); the actions drawn from np.random.default_rng(action_seed_base + seed)."""
     env = Highway(**config)
     episodes = []
     for seed in seeds:
-        actions = np.random.default_rng(1000 + seed)
+        actions = np.random.default_rng(action_seed_base + seed)
         obs, info = env.reset(seed=seed)
         steps = [(obs, 0.0, False, False, info)]
         done = False

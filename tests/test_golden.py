@@ -177,21 +177,14 @@ def bc_run(margins):
 def highway_trajectories():
     """6 episodes of random actions on the default highway with 16 rays, per seed: the length,
     each step's observation sum and reward, and the final info (counts and floats)."""
-    from highway import Highway
+    from drives import drives
 
-    env = Highway(n_rays=16)
     out = {}
-    for seed in range(6):
-        rng = np.random.default_rng(100 + seed)
-        obs, _ = env.reset(seed=seed)
-        obs_sums, rewards, done = [float(obs.sum(dtype=np.float64))], [], False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(int(rng.integers(5)))
-            obs_sums.append(float(obs.sum(dtype=np.float64)))
-            rewards.append(float(reward))
-            done = terminated or truncated
+    for seed, steps in enumerate(drives({"n_rays": 16}, range(6), action_seed_base=100)):
+        info = steps[-1][4]
         out[str(seed)] = {
-            "steps": len(rewards), "obs_sum": obs_sums, "reward": rewards,
+            "steps": len(steps) - 1, "obs_sum": [float(s[0].sum(dtype=np.float64)) for s in steps],
+            "reward": [float(s[1]) for s in steps[1:]],
             **{f"info_{k}": int(info[k]) for k in INFO_COUNTS},
             **{f"info_{k}": float(info[k]) for k in sorted(info) if k not in INFO_COUNTS}}
     return out
