@@ -34,7 +34,7 @@ import os
 
 import numpy as np
 
-from lidar import number_in   # the one range rule of every setting (lidar.py: numpy alone)
+from highway import number_in  # TEMP (h2): h1's ailrs.py replaces this at merge
 
 # =============================================================================================
 # Algorithm 1: the loop first, then its pieces in the order it uses them

@@ -136,7 +136,7 @@ import time
 import numpy as np
 import pymunk
 
-from lidar import MAX_RAYS, Lidar, number_in
+from lidar import Lidar
 
 try:
     import pymunk.batch
@@ -181,6 +181,46 @@ CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100
 # ----------------------------------------------------------------------------------------------
 # The configuration: every setting's default, what it may be, and the checks
 # ----------------------------------------------------------------------------------------------
+def number_in(kind, low, high=None, *, above=False):
+    """The one range rule of every module's settings and sizes: a finite `kind` (int or float)
+    from `low` (excluded if `above`) up to `high` (None: no upper bound). The result parses a
+    command-line text (an argparse type); its `accepts(value)` tells whether a value is allowed,
+    `check(name, value)` returns it as `kind` or raises a ValueError naming `name` and the range,
+    and `allowed` says the range in words. A whole number is an int or numpy integer, never a
+    bool; a number may also be a float."""
+    noun = "a whole number" if kind is int else "a number"
+    shown = (str if kind is int else "{:g}".format)
+    allowed = f"{noun} {'>' if above else '>='} {shown(low)}"
+    if high is not None:
+        allowed += f" and <= {shown(high)}"
+    elif kind is float:
+        allowed = "a finite " + allowed[2:]
+
+    def accepts(value):
+        if isinstance(value, (np.integer, np.floating)):
+            value = value.item()
+        whole = isinstance(value, int) and not isinstance(value, bool)
+        if not (whole or (kind is float and isinstance(value, float) and math.isfinite(value))):
+            return False
+        return (low < value if above else low <= value) and (high is None or value <= high)
+
+    def check(name, value):
+        if not accepts(value):
+            raise ValueError(f"{name} must be {allowed}; got {value!r}")
+        return kind(value.item() if isinstance(value, (np.integer, np.floating)) else value)
+
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
+        if not accepts(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {allowed}")
+        return value
+    parse.allowed, parse.accepts, parse.check = allowed, accepts, check
+    return parse
+
+
 DEFAULTS = dict(
     lanes=5,                 # number of lanes (the paper's simulator: 5), at least 2
     vehicles=12,             # other vehicles around the ego (the paper's: 0 to 32)
@@ -202,7 +242,8 @@ DEFAULTS = dict(
 )
 
 # The upper bound of every size, checked before anything is allocated (10**9 LIDAR rays would
-# take 7 GiB, a million lanes the constructor hours). lidar.MAX_RAYS = 3600 bounds n_rays.
+# take 7 GiB, a million lanes the constructor hours).
+MAX_RAYS = 3600          # one ray every 0.1°
 MAX_LANES = 100          # more lanes than any highway has
 MAX_VEHICLES = 1000      # other vehicles an episode (the leader search is O(vehicles²))
 MAX_BATCH = 10**4        # episodes of a HighwayBatch or vector env (about 0.3 MB each)

@@ -29,29 +29,26 @@ Three pymunk facts matter for a correct scan:
   such bodies as ``moved=`` and they are reindexed before the scan.
 """
 
-import argparse
 import math
 
 import numpy as np
-
-
-MAX_RAYS = 3600   # one ray every 0.1°: the most rays a Lidar has (checked before allocating)
+import pymunk
 
 
 class Lidar:
     """A fan of ``n_rays`` evenly spaced rays of length ``max_range`` (metres).
 
     Args:
-        n_rays: number of rays, 1 to MAX_RAYS. Ray k points at ``heading + 2πk / n_rays``.
+        n_rays: number of rays, >= 1. Ray k points at ``heading + 2πk / n_rays``.
         max_range: ray length in metres, > 0. A ray that hits nothing reads ``max_range``.
         radius: thickness of each ray (pymunk's segment-query radius), >= 0. 0 is a thin ray.
+
+    Assumes valid input: the highway checks n_rays and the range (its CONFIG_RANGES) before it
+    builds one.
     """
 
     def __init__(self, n_rays, max_range, radius=0.0):
-        n_rays = number_in(int, 1, MAX_RAYS).check("n_rays", n_rays)
-        self.n_rays = n_rays
-        self.max_range = number_in(float, 0.0, above=True).check("max_range (metres)", max_range)
-        self.radius = number_in(float, 0.0).check("radius (metres)", radius)
+        self.n_rays, self.max_range, self.radius = int(n_rays), float(max_range), float(radius)
         # Ray directions relative to the heading, computed once: angle_k = 2πk / n_rays.
         self.angles = 2.0 * np.pi * np.arange(self.n_rays) / self.n_rays
         self._fan = self.max_range * np.stack([np.cos(self.angles), np.sin(self.angles)], axis=1)
@@ -126,7 +123,6 @@ class Lidar:
 
     @staticmethod
     def _filter(exclude):
-        import pymunk   # imported here so that `number_in` below needs numpy alone (ailrs's checks)
         return pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ exclude)
 
 
@@ -148,43 +144,3 @@ def chipmunk_segment_query():
     except Exception:   # ImportError, AttributeError, cffi's error for an unknown struct
         return None
 
-
-def number_in(kind, low, high=None, *, above=False):
-    """The one range rule of every module's settings and sizes: a finite `kind` (int or float)
-    from `low` (excluded if `above`) up to `high` (None: no upper bound). The result parses a
-    command-line text (an argparse type); its `accepts(value)` tells whether a value is allowed,
-    `check(name, value)` returns it as `kind` or raises a ValueError naming `name` and the range,
-    and `allowed` says the range in words. A whole number is an int or numpy integer, never a
-    bool; a number may also be a float. Lives in lidar.py, the lowest module, so that all four
-    can use it."""
-    noun = "a whole number" if kind is int else "a number"
-    shown = (str if kind is int else "{:g}".format)
-    allowed = f"{noun} {'>' if above else '>='} {shown(low)}"
-    if high is not None:
-        allowed += f" and <= {shown(high)}"
-    elif kind is float:
-        allowed = "a finite " + allowed[2:]
-
-    def accepts(value):
-        if isinstance(value, (np.integer, np.floating)):
-            value = value.item()
-        whole = isinstance(value, int) and not isinstance(value, bool)
-        if not (whole or (kind is float and isinstance(value, float) and math.isfinite(value))):
-            return False
-        return (low < value if above else low <= value) and (high is None or value <= high)
-
-    def check(name, value):
-        if not accepts(value):
-            raise ValueError(f"{name} must be {allowed}; got {value!r}")
-        return kind(value.item() if isinstance(value, (np.integer, np.floating)) else value)
-
-    def parse(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
-        if not accepts(value):
-            raise argparse.ArgumentTypeError(f"{text!r} is not {allowed}")
-        return value
-    parse.allowed, parse.accepts, parse.check = allowed, accepts, check
-    return parse

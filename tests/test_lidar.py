@@ -206,10 +206,3 @@ def test_360_rays_work():
     obs, *_ = env.step(0)
     assert np.all((obs >= 0) & (obs <= 1))
 
-
-@pytest.mark.parametrize("kwargs", [dict(n_rays=0, max_range=1.0), dict(n_rays=2.5, max_range=1.0),
-                                    dict(n_rays=4, max_range=-1.0),
-                                    dict(n_rays=4, max_range=float("nan"))])
-def test_bad_lidar_config(kwargs):
-    with pytest.raises(ValueError):
-        Lidar(**kwargs)
