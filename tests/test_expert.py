@@ -2,6 +2,7 @@
 bad files are rejected."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 import expert
-from expert import DEMOS_FORMAT, METRICS, Expert, keep_lane, load, record, save
+from expert import (DEMOS_FORMAT, METRICS, Expert, keep_lane, load, read_npz, record, save,
+                    write_atomic)
 from highway import ACCELERATE, DECELERATE, KEEP, LEFT, RIGHT, Highway
 from in_process import run_here
 
@@ -180,138 +182,178 @@ def test_each_episode_replays_from_its_seed(demos):
 def test_round_trip(demos, tmp_path):
     path = tmp_path / "demos.npz"
     save(path, demos)
-    back = load(path, env=Highway())
+    back = load(path, env=Highway(vehicles=8))
     for name in ("observations", "actions", "lengths", "seeds", "collided"):
         np.testing.assert_array_equal(getattr(back, name), getattr(demos, name))
         assert getattr(back, name).dtype == getattr(demos, name).dtype
     for k in METRICS:
         np.testing.assert_array_equal(back.metrics[k], demos.metrics[k])
-    assert back.meta["format"] == DEMOS_FORMAT and "digest" in back.meta
-    assert not list(tmp_path.glob(".*.tmp-*"))  # no temp file left behind
+    assert back.meta == json.loads(json.dumps(demos.meta)) and back.meta["format"] == DEMOS_FORMAT
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.npz"]   # no temporary file
+    with np.load(path, allow_pickle=False) as f:   # plain arrays, the metadata as bytes
+        assert f["meta"].dtype == np.uint8 and f["observations"].dtype == np.float32
 
 
-def write_raw(path, arrays, meta, fix_digest=True):
-    """Write a demonstrations file by hand, with a digest that matches its arrays."""
-    meta = dict(meta)
-    if fix_digest:
-        meta["digest"] = expert._arrays_digest(arrays)
-    np.savez(path, meta=np.array(json.dumps(meta)), **arrays)
+def test_save_never_replaces(demos, tmp_path):
+    path = tmp_path / "demos.npz"
+    path.write_bytes(b"notes")
+    with pytest.raises(FileExistsError):
+        save(path, demos)
+    assert path.read_bytes() == b"notes"
 
 
-def tampered(demos, **changes):
-    arrays = expert._demo_arrays(demos)
-    for key, value in changes.items():
-        if value is None:
-            del arrays[key]
-        else:
-            arrays[key] = value
-    return arrays
+def demo_arrays(demos, **changes):
+    """The arrays `save` writes for `demos`, with `changes` (None deletes an array)."""
+    arrays = dict(observations=demos.observations, actions=demos.actions, lengths=demos.lengths,
+                  seeds=demos.seeds, collided=demos.collided,
+                  meta=np.frombuffer(json.dumps(demos.meta).encode(), np.uint8),
+                  **{f"metric_{k}": v for k, v in demos.metrics.items()})
+    arrays.update(changes)
+    return {k: v for k, v in arrays.items() if v is not None}
+
+
+def changed(demos, change):
+    obs, actions = demos.observations.copy(), demos.actions.copy()
+    if change == "missing":
+        return dict(actions=None)
+    if change == "obs_int":
+        return dict(observations=obs.astype(np.int64))
+    if change in ("nan", "range"):
+        obs[3, 2] = np.nan if change == "nan" else 1.5
+        return dict(observations=obs)
+    if change == "bad_action":
+        actions[1] = 7
+        return dict(actions=actions)
+    return dict(
+        lengths=dict(lengths=demos.lengths + 1),
+        zero_length=dict(lengths=np.array([0, *demos.lengths[1:]])),
+        seeds=dict(seeds=demos.seeds[:2]), short_actions=dict(actions=demos.actions[:-1]),
+        meta_text=dict(meta=np.frombuffer(b"{not json", np.uint8)),
+        format=dict(meta=np.frombuffer(json.dumps({"format": "other"}).encode(), np.uint8)),
+    )[change]
 
 
 @pytest.mark.parametrize("change,match", [
-    (dict(actions=None), "missing keys"),
-    ("obs_int", "dtype"),
-    ("nan", "NaN"),
-    ("range", "outside \\[0, 1\\]"),
-    ("bad_action", "actions outside"),
-    ("lengths", "do not add up"),
-    ("seeds", "one per episode"),
-    ("short_actions", "actions have shape"),
+    ("missing", "missing arrays"), ("obs_int", "observations is int64"), ("nan", "NaN"),
+    ("range", "outside \\[0, 1\\]"), ("bad_action", "actions outside"),
+    ("lengths", "observations is float32"), ("zero_length", "lengths must"),
+    ("seeds", r"seeds is int64 \(2,\)"), ("short_actions", "actions is int64"),
+    ("meta_text", "not JSON"), ("format", "not a ailrs-demonstrations-v2 file"),
 ])
 def test_bad_contents_are_rejected(demos, tmp_path, change, match):
-    obs = demos.observations
-    if change == "obs_int":
-        arrays = tampered(demos, observations=obs.astype(np.int64))
-    elif change == "nan":
-        bad = obs.copy()
-        bad[3, 2] = np.nan
-        arrays = tampered(demos, observations=bad)
-    elif change == "range":
-        bad = obs.copy()
-        bad[0, 0] = 1.5
-        arrays = tampered(demos, observations=bad)
-    elif change == "bad_action":
-        bad = demos.actions.copy()
-        bad[1] = 7
-        arrays = tampered(demos, actions=bad)
-    elif change == "lengths":
-        arrays = tampered(demos, lengths=demos.lengths + 1)
-    elif change == "seeds":
-        arrays = tampered(demos, seeds=demos.seeds[:2])
-    elif change == "short_actions":
-        arrays = tampered(demos, actions=demos.actions[:-1])
-    else:
-        arrays = tampered(demos, **change)
     path = tmp_path / "bad.npz"
-    write_raw(path, arrays, demos.meta)
-    with pytest.raises(ValueError, match=match):
+    np.savez(path, **demo_arrays(demos, **changed(demos, change)))
+    with pytest.raises(ValueError, match=match) as error:
         load(path)
-
-
-def test_missing_file(tmp_path):
-    with pytest.raises(ValueError, match="does not exist"):
-        load(tmp_path / "nope.npz")
-
-
-def test_not_an_npz(tmp_path):
-    path = tmp_path / "junk.npz"
-    path.write_bytes(b"this is not a zip file at all")
-    with pytest.raises(ValueError, match="not a readable"):
-        load(path)
-
-
-def test_truncated_file_never_loads(demos, tmp_path):
-    path = tmp_path / "demos.npz"
-    save(path, demos)
-    data = path.read_bytes()
-    for cut in (len(data) // 3, len(data) // 2, len(data) - 10):
-        short = tmp_path / f"cut{cut}.npz"
-        short.write_bytes(data[:cut])
-        with pytest.raises(ValueError):
-            load(short)
-
-
-def test_corrupted_values_fail_the_digest(demos, tmp_path):
-    arrays = expert._demo_arrays(demos)
-    meta = dict(demos.meta, digest=expert._arrays_digest(arrays))
-    bad = dict(arrays)
-    bad["observations"] = arrays["observations"].copy()
-    bad["observations"][0, 0] = 0.123  # a plausible value, so only the digest can tell
-    path = tmp_path / "edited.npz"
-    write_raw(path, bad, meta, fix_digest=False)
-    with pytest.raises(ValueError, match="digest"):
-        load(path)
-
-
-def test_object_arrays_are_refused(demos, tmp_path):
-    arrays = expert._demo_arrays(demos)
-    arrays["observations"] = np.array([object()] * 3, dtype=object)
-    path = tmp_path / "pickle.npz"
-    np.savez(path, meta=np.array(json.dumps(demos.meta)), **arrays)
-    with pytest.raises(ValueError, match="not a readable"):
-        load(path)
-
-
-def test_wrong_format_tag(demos, tmp_path):
-    path = tmp_path / "other.npz"
-    write_raw(path, expert._demo_arrays(demos), dict(demos.meta, format="something-else"))
-    with pytest.raises(ValueError, match="not a ailrs-demonstrations"):
-        load(path)
+    assert str(path) in str(error.value) and "\n" not in str(error.value)
 
 
 def test_observation_size_must_match_the_env(demos, tmp_path):
     path = tmp_path / "demos.npz"
     save(path, demos)
-    with pytest.raises(ValueError, match="env in use"):
+    with pytest.raises(ValueError, match="env in use.*record the same episodes with python "
+                       "expert.py --n-rays 16 --episodes 3 --seed 5 --out demos-16-rays.npz"):
         load(path, env=Highway(n_rays=16))
+    with pytest.raises(ValueError, match="lanes=5.*lanes=4"):
+        load(path, env=Highway(lanes=4))
 
 
-def test_record_rejects_bad_arguments():
-    env = Highway(vehicles=2)
-    with pytest.raises(ValueError, match="episodes"):
-        record(env, keep_lane, 0, seed=0)
-    with pytest.raises(ValueError, match="seed"):
-        record(env, keep_lane, 1, seed=-3)
+# ------------------------------------------------------------------ write_atomic and read_npz
+def writing(data):
+    return lambda f: f.write(data)
+
+
+def test_write_atomic_writes_and_replaces(tmp_path):
+    path = tmp_path / "f.bin"
+    write_atomic(path, writing(b"one"))
+    write_atomic(path, writing(b"two"))
+    assert path.read_bytes() == b"two" and os.listdir(tmp_path) == ["f.bin"]
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink", "dangling symlink", "folder"])
+def test_write_atomic_exclusive_refuses_any_existing_path(tmp_path, kind):
+    target, path = tmp_path / "target", tmp_path / "out"
+    target.write_bytes(b"keep")
+    if kind == "file":
+        path.write_bytes(b"keep")
+    elif kind == "folder":
+        path.mkdir()
+    else:
+        path.symlink_to(target if kind == "symlink" else tmp_path / "nowhere")
+    before = sorted(os.listdir(tmp_path))
+    with pytest.raises(FileExistsError) as error:
+        write_atomic(path, writing(b"new"), exclusive=True)
+    assert error.value.filename == str(path)
+    assert sorted(os.listdir(tmp_path)) == before and target.read_bytes() == b"keep"
+    if kind == "file":
+        assert path.read_bytes() == b"keep"
+    else:
+        assert path.is_symlink() if kind.endswith("symlink") else path.is_dir()
+
+
+def test_write_atomic_replaces_a_symlink_itself_never_its_target(tmp_path):
+    target, link = tmp_path / "target", tmp_path / "link"
+    target.write_bytes(b"keep")
+    link.symlink_to(target)
+    write_atomic(link, writing(b"new"))
+    assert not link.is_symlink() and link.read_bytes() == b"new"
+    assert target.read_bytes() == b"keep"
+
+
+@pytest.mark.parametrize("exclusive", [False, True])
+def test_a_failing_write_leaves_the_old_file_and_no_temporary_file(tmp_path, exclusive):
+    path = tmp_path / ("new" if exclusive else "old")
+    if not exclusive:
+        path.write_bytes(b"old")
+
+    def fails(f):
+        f.write(b"partial")
+        raise RuntimeError("disk on fire")
+
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        write_atomic(path, fails, exclusive=exclusive)
+    assert os.listdir(tmp_path) == ([] if exclusive else ["old"])
+    assert exclusive or path.read_bytes() == b"old"
+
+
+def test_write_atomic_errors_name_the_path(tmp_path):
+    path = tmp_path / "missing-folder" / "f.bin"
+    with pytest.raises(OSError) as error:
+        write_atomic(path, writing(b"x"))
+    assert error.value.filename == str(path)
+
+
+def test_read_npz_reads_every_array(tmp_path):
+    path = tmp_path / "a.npz"
+    np.savez(path, x=np.arange(3), y=np.eye(2))
+    arrays = read_npz(path)
+    assert sorted(arrays) == ["x", "y"] and arrays["y"].tolist() == [[1, 0], [0, 1]]
+
+
+@pytest.mark.parametrize("kind,match", [
+    ("missing", "No such file"), ("fifo", "a fifo"), ("folder", "a folder"),
+    ("truncated", "not a readable .npz"), ("pickled", "not a readable .npz"),
+    ("not a zip", "not a readable .npz"), ("npy", "not a readable .npz"),
+])
+def test_read_npz_refuses_in_one_line_naming_the_path(tmp_path, kind, match):
+    path = tmp_path / "x.npz"
+    if kind == "fifo":
+        os.mkfifo(path)                  # no writer: an open that waited would block for ever
+    elif kind == "folder":
+        path.mkdir()
+    elif kind == "truncated":
+        np.savez(path, x=np.arange(1000))
+        path.write_bytes(path.read_bytes()[:-300])
+    elif kind == "pickled":
+        np.savez(path, x=np.array([object(), 1], dtype=object))
+    elif kind == "not a zip":
+        path.write_bytes(b"this is not a zip file at all")
+    elif kind == "npy":
+        with open(path, "wb") as f:
+            np.save(f, np.arange(3))
+    with pytest.raises(ValueError, match=match) as error:
+        read_npz(path)
+    assert str(path) in str(error.value) and "\n" not in str(error.value)
 
 
 # ------------------------------------------------------------------ command line
@@ -345,9 +387,38 @@ def test_cli_bad_arguments_exit_2_with_one_line(args, match):
     assert len(r.stderr.strip().splitlines()) == 1 and match in r.stderr
 
 
-def test_cli_out_is_a_folder(tmp_path):
-    r = run_cli_here("--episodes", "1", "--out", str(tmp_path))
-    assert r.returncode == 2 and "is a folder; give a file name" in r.stderr
+@pytest.mark.parametrize("kind", ["file", "symlink", "fifo", "folder"])
+def test_cli_never_overwrites_an_existing_out(tmp_path, kind):
+    out, target = tmp_path / "d.npz", tmp_path / "target"
+    target.write_bytes(b"keep")
+    if kind == "file":
+        out.write_bytes(b"keep")
+    elif kind == "symlink":
+        out.symlink_to(target)
+    elif kind == "fifo":
+        os.mkfifo(out)
+    else:
+        out.mkdir()
+    before = sorted(os.listdir(tmp_path))
+    r = run_cli_here("--episodes", "1", "--out", str(out))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "exists and is never replaced" in r.stderr and r.stdout == ""
+    assert sorted(os.listdir(tmp_path)) == before and target.read_bytes() == b"keep"
+    assert kind != "file" or out.read_bytes() == b"keep"
+
+
+def test_cli_out_appearing_while_recording_is_not_replaced(tmp_path, monkeypatch):
+    out = tmp_path / "d.npz"
+
+    def record_then_someone_writes(*args, **kwargs):
+        demos = record(*args, **kwargs)
+        out.write_bytes(b"theirs")
+        return demos
+
+    monkeypatch.setattr(expert, "record", record_then_someone_writes)
+    r = run_cli_here("--episodes", "1", "--out", str(out))
+    assert r.returncode == 2 and "appeared while the episodes were recorded" in r.stderr
+    assert out.read_bytes() == b"theirs" and os.listdir(tmp_path) == ["d.npz"]
 
 
 def test_cli_watch():
