@@ -1,22 +1,16 @@
 """The expert driver, its demonstrations, and the project's one file writer and .npz reader.
 
-`Expert` is a rule-based supervisor that decides from **the observation the learner sees** (the
-LIDAR ranges and the six extras of `highway.py`), never from the simulator's state: a learner
-can in principle match it, and "what would the expert do here?" can be asked on any state.
-In order of priority (`Expert.act`): 1. blocked by a slower vehicle ahead, pass it on the left,
-else the right, where the warning is off and the LIDAR sees that lane clear `pass_margin` m
-further (MOBIL's incentive and safety test, read off the observation); 2. boxed in, follow it,
-slowing to its speed; 3. keep right when the right lane is seen free as far as a slower car
-would matter (the default 32 rays see only about 26 m into the next lane, `side_horizon`, too
-short: then it stays; with the paper's 360 rays it returns right); 4. cruise near the top of
-the speed band. The side warnings flag cars and road edges alike, so it never starts a change
-into either. It has no memory: away from a lane's centre (`lateral_offset`, from the guard
-rails) it decides no lane change and lets the manoeuvre under way run on.
+`Expert` decides from **the observation the learner sees** (the LIDAR and the six extras),
+never the simulator's state, so a learner can match it and "what would the expert do here?"
+can be asked on any state. By priority (`Expert.act`): pass a slower vehicle ahead where the
+side's warning is off and the LIDAR sees that lane clearer (MOBIL's incentive and safety test,
+read off the observation); boxed in, follow it; keep right where the LIDAR sees that lane free
+far enough (32 rays see about 26 m into it, too short: it stays; 360 rays return right); else
+cruise near the top speed. No memory: mid-change (`lateral_offset`) it lets the change run on.
 
-Demonstrations (`record`, `save`, `load`) follow imitation's trajectories: observations and
-actions, each episode's seed, whether it collided, and per-episode metrics, in one `.npz` of
-plain arrays (the JSON metadata as bytes) loaded with ``allow_pickle=False``. `write_atomic` and
-`read_npz` are the project's one way to write a file and to read an .npz (ailrs.py's too).
+Demonstrations (`record`, `save`, `load`): one `.npz` of plain arrays (metadata as JSON bytes)
+loaded with ``allow_pickle=False``. `write_atomic` and `read_npz` are the project's one way to
+write a file and to read an .npz (ailrs.py's too).
 
     python expert.py --episodes 20 --n-rays 16 --out demos.npz  # demonstrations for ailrs.py
     python expert.py --watch                          # watch the expert drive
@@ -56,8 +50,8 @@ class Expert:
                  cruise_fraction=0.97):
         c = dict(DEFAULTS, **(config or {}))
         self.n_rays, self.lidar_range = int(c["n_rays"]), float(c["lidar_range"])
-        self.lane_width = float(c["lane_width"])
-        self.road_width = int(c["lanes"]) * self.lane_width
+        self.lane_width = w = float(c["lane_width"])
+        self.road_width = int(c["lanes"]) * w
         self.speed_max = float(c["speed_max_kmh"]) / 3.6
         self.block_seconds, self.pass_margin = float(block_seconds), float(pass_margin)
         self.cruise_fraction = float(cruise_fraction)
@@ -96,8 +90,7 @@ class Expert:
         to_right = obs[self._abeam_right] * self.lidar_range * self._sin[self._abeam_right]
         if abs(to_left + to_right - self.road_width) < 0.4:
             return self._offset(0.5 * (to_right + self.road_width - to_left))
-        offsets = [self._offset(y) for y in (to_right, self.road_width - to_left)]
-        best = min(offsets, key=abs)
+        best = min((self._offset(y) for y in (to_right, self.road_width - to_left)), key=abs)
         return best if abs(best) < 0.3 else None
 
     def _offset(self, y):
@@ -108,9 +101,8 @@ class Expert:
         """Metres ahead that the next lane on one side is seen clear (inf if no hit there): a
         hit is in it if it lands ½w to 1½w − 0.4 m to the side (a car there spans w ∓ 1 m)."""
         d = obs[rays].astype(np.float64) * self.lidar_range
-        hit = d < self.lidar_range - 1e-6
         lateral = d * self._sin[rays]
-        in_lane = (hit & (lateral >= 0.5 * self.lane_width)
+        in_lane = ((d < self.lidar_range - 1e-6) & (lateral >= 0.5 * self.lane_width)
                    & (lateral <= 1.5 * self.lane_width - 0.4))
         if not in_lane.any():
             return math.inf
@@ -124,10 +116,9 @@ class Expert:
                              f"n_rays={self.n_rays}; got {obs.shape}")
         left_warning, right_warning, front_warning, forward, forward_speed, own_speed = obs[-6:]
         gap = forward * self.lidar_range if forward < 1.0 else math.inf
-        speed = own_speed * self.speed_max
         offset = self.lateral_offset(obs)
         settled = offset is not None and abs(offset) < 0.3
-        block_distance = 10.0 + self.block_seconds * speed
+        block_distance = 10.0 + self.block_seconds * (own_speed * self.speed_max)
         blocked = front_warning or (gap < block_distance and forward_speed < self.cruise_fraction)
         if settled and blocked:
             # 1. Pass: the side lane must be safe now (warning off) and better (clearer ahead).
@@ -136,9 +127,7 @@ class Expert:
             if not right_warning and self.side_clearance(obs, self._right) > gap + self.pass_margin:
                 return RIGHT
         if blocked:   # 2. boxed in (or mid-change): follow, slowing to its speed if warned
-            if front_warning and own_speed > forward_speed + 0.01:
-                return DECELERATE
-            return KEEP
+            return DECELERATE if front_warning and own_speed > forward_speed + 0.01 else KEEP
         if (settled and not right_warning
                 and self.side_horizon >= min(block_distance, 0.9 * self.lidar_range)
                 and self.side_clearance(obs, self._right) == math.inf):
@@ -189,10 +178,9 @@ def run_episodes(env, policy, seeds):
     or is a callable obs → action without state between calls (not `RandomPolicy`)."""
     act_batch = getattr(policy, "act_batch", None)
 
-    def act(obs, running):
+    def act(obs, running):   # a callable's actions as it gives them (the highway refuses 3.9)
         if act_batch is not None:
             return np.asarray(act_batch(obs), dtype=np.int64)
-        # as the policy gives them: the highway refuses 3.9 or True, never truncates them
         return np.array([policy(o) if r else 0 for o, r in zip(obs, running)])
 
     batch = env.batch_of(len(seeds))
@@ -204,29 +192,30 @@ def run_episodes(env, policy, seeds):
 
 
 def run_episode(env, policy, seed):
-    """One episode of ``policy`` (a callable obs → action). Returns (obs, actions, metrics)."""
-    # the actions as the policy gives them, checked by env.step: 3.9 is refused, not truncated
+    """One episode of ``policy`` (a callable obs → action): (obs, actions, metrics). The actions
+    go to env.step as the policy gives them (3.9 is refused there, never truncated)."""
     observations, actions, rewards, infos = zip(*episode(env, policy, seed))
     return np.array(observations, dtype=np.float32), np.array(actions, dtype=np.int64), \
         episode_metrics(infos, rewards)
 
 
 # ---------- Files: the project's one way to write a file, and its one .npz reader
+_NOFOLLOW, _NONBLOCK = getattr(os, "O_NOFOLLOW", 0), getattr(os, "O_NONBLOCK", 0)
+
+
 def write_atomic(path, write, *, exclusive=False):
-    """Write the file ``path``: ``write(f)`` fills a new temporary file (binary; mkstemp's
-    O_CREAT|O_EXCL) in its folder, flushed, fsynced and ``os.replace``d onto ``path``, which so
-    holds the old file or the whole new one (a link there is replaced itself, never written
-    through). ``exclusive``: first create ``path`` with O_CREAT|O_EXCL|O_NOFOLLOW, so that any
-    existing path (link, folder, ...) is refused with FileExistsError, untouched. On a failure
-    the temporary file and that placeholder are removed; an OSError names ``path``. The mode is
-    open()'s (0666 less the umask)."""
+    """Write ``path``: ``write(f)`` fills a new temporary file (binary; mkstemp's O_EXCL) in its
+    folder, fsynced and ``os.replace``d onto ``path``, which so holds the old file or the whole
+    new one (a link there is replaced, never written through). ``exclusive``: ``path`` is first
+    created with O_CREAT|O_EXCL|O_NOFOLLOW, so any existing path (a link, a folder) is refused
+    with FileExistsError, untouched. On a failure the temporary file and that placeholder are
+    removed; an OSError names ``path``. The mode is open()'s (0666 less the umask)."""
     path = os.fspath(path)
     folder, name = os.path.split(os.path.abspath(path))
     placeholder = tmp = None
     try:
         if exclusive:
-            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-            os.close(os.open(path, flags, 0o666))
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW, 0o666))
             placeholder = path
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name[:100]}.tmp-")
         umask = os.umask(0o022)   # read the umask (only by setting it), then restore it
@@ -255,14 +244,13 @@ def read_npz(path):
     a ValueError of one line naming ``path``."""
     path = os.fspath(path)
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+        fd = os.open(path, os.O_RDONLY | _NONBLOCK | getattr(os, "O_BINARY", 0))
     except OSError as error:
         raise ValueError(f"{path!r}: {error.strerror}") from None
-    mode = os.fstat(fd).st_mode
-    if not stat.S_ISREG(mode):
+    kind = stat.S_IFMT(os.fstat(fd).st_mode)
+    if kind != stat.S_IFREG:
         os.close(fd)
-        kind = "a folder" if stat.S_ISDIR(mode) else "a fifo" if stat.S_ISFIFO(mode) else \
-            "not a regular file"
+        kind = {stat.S_IFDIR: "a folder", stat.S_IFIFO: "a fifo"}.get(kind, "not a regular file")
         raise ValueError(f"{path!r} is {kind}, not an .npz file")
     with os.fdopen(fd, "rb") as f:
         try:
@@ -279,9 +267,8 @@ def read_npz(path):
 # ---------- Demonstrations
 @dataclasses.dataclass
 class Demonstrations:
-    """Recorded episodes, concatenated, like a list of imitation's trajectories: episode e is
-    rows ``starts[e]:starts[e] + lengths[e]`` of `observations` (the states acted on, not the
-    final one) and `actions`."""
+    """Recorded episodes, concatenated, like imitation's trajectories: episode e is rows
+    ``starts[e]:starts[e] + lengths[e]`` of `observations` (the states acted on) and `actions`."""
 
     observations: np.ndarray   # (T, obs_dim) float32 in [0, 1]
     actions: np.ndarray        # (T,) int64 in the highway's action set
@@ -305,10 +292,9 @@ class Demonstrations:
 
 
 def record(env, policy, episodes, seed, progress=None):
-    """`Demonstrations` of ``policy`` (a callable obs → action: an `Expert`, `keep_lane`, ...)
-    over ``episodes`` episodes, episode i from env seed ``seed + i``; ``progress(i, metrics)``
-    is called after each. Assumes valid input (episodes >= 1, a seed in SEED's range): checked
-    where it enters (the CLI, ailrs's Config)."""
+    """`Demonstrations` of ``policy`` (obs → action) over ``episodes`` episodes, episode i from
+    env seed ``seed + i``, calling ``progress(i, metrics)`` after each. Assumes valid input
+    (episodes >= 1, a seed in SEED's range): checked where it enters (the CLI, ailrs's Config)."""
     runs = []
     for i in range(episodes):
         runs.append(run_episode(env, policy, int(seed) + i))
@@ -328,19 +314,18 @@ def record(env, policy, episodes, seed, progress=None):
                   policy=getattr(policy, "__name__", type(policy).__name__)))
 
 
-# A demonstrations file's arrays and their dtype kinds (meta: its JSON text as uint8 bytes).
+# A demonstrations file's arrays and their dtype kinds (meta: JSON text as uint8 bytes).
 _DTYPES = dict(meta="u", observations="f", actions="iu", lengths="iu", seeds="iu", collided="b",
                **{f"metric_{k}": "f" for k in METRICS})
 
-# The highway settings that change what an observation or an action means: demonstrations are
-# used only on a highway that agrees on them (episode length and traffic may differ).
+# The highway settings that give observations and actions their meaning (demonstrations are
+# used only on a highway that agrees on them; episode length and traffic may differ).
 SAME_MEANING = ("n_rays", "lidar_range", "lanes", "lane_width", "physics_hz", "decision_hz",
                 "speed_min_kmh", "speed_max_kmh", "speed_step_kmh", "lane_change_seconds")
 
 
 def save(path, demos):
-    """Write ``demos`` to the new file ``path`` (.npz) with `write_atomic`, exclusive: an
-    existing path is never replaced (FileExistsError)."""
+    """Write ``demos`` to the new file ``path`` (.npz; an existing path: FileExistsError)."""
     arrays = dict(observations=demos.observations, actions=demos.actions, lengths=demos.lengths,
                   seeds=demos.seeds, collided=demos.collided,
                   **{f"metric_{k}": v for k, v in demos.metrics.items()})
@@ -349,11 +334,10 @@ def save(path, demos):
 
 
 def load(path, env=None):
-    """The `Demonstrations` that `save` wrote to ``path`` (read by `read_npz`), checked: the
-    arrays, their dtypes and shapes, episode lengths (each >= 1) summing to T, observations in
-    [0, 1], actions in the action set; with ``env``, its observation size and the settings of
-    SAME_MEANING must be the recorded ones. Any problem: a ValueError of one line naming
-    ``path``."""
+    """The `Demonstrations` `save` wrote to ``path`` (`read_npz`), checked: the arrays, dtypes
+    and shapes, episode lengths (each >= 1) summing to T, observations in [0, 1], actions in
+    the action set; with ``env``, its observation size and SAME_MEANING settings must be the
+    recorded ones. Any problem: a ValueError of one line naming ``path``."""
     path = os.fspath(path)
     arrays = read_npz(path)
 
@@ -371,52 +355,44 @@ def load(path, env=None):
             and isinstance(meta.get("env_config"), dict)
             and isinstance(meta.get("observation_layout"), list)):
         raise bad(f"not a {DEMOS_FORMAT} file (its metadata)")
-    lengths = arrays["lengths"]
-    if lengths.ndim != 1 or lengths.dtype.kind not in "iu" or not len(lengths) \
-            or lengths.min() < 1:
+    obs, actions, lengths = arrays["observations"], arrays["actions"], arrays["lengths"]
+    if lengths.dtype.kind not in "iu" or lengths.ndim != 1 or not len(lengths) or min(lengths) < 1:
         raise bad("lengths must hold each episode's length, a whole number >= 1")
-    steps, n = int(lengths.sum()), len(lengths)
-    shapes = dict(meta=arrays["meta"].shape[:1], observations=(steps, len(meta["observation_layout"])),
-                  actions=(steps,), lengths=(n,), seeds=(n,), collided=(n,),
-                  **{f"metric_{k}": (n,) for k in METRICS})
+    t, n = int(lengths.sum()), len(lengths)
+    shapes = dict(meta=arrays["meta"].shape[:1], observations=(t, len(meta["observation_layout"])),
+                  actions=(t,), lengths=(n,), seeds=(n,), collided=(n,))
     for key, kinds in _DTYPES.items():
-        if arrays[key].dtype.kind not in kinds or arrays[key].shape != shapes[key]:
-            raise bad(f"{key} is {arrays[key].dtype} {arrays[key].shape}, expected shape "
-                      f"{shapes[key]} (from the {n} episode lengths and the recorded layout) "
-                      f"of dtype kind {'/'.join(kinds)}")
-    obs, actions = arrays["observations"], arrays["actions"]
+        shape = shapes.get(key, (n,))   # metric_*: one an episode
+        if arrays[key].dtype.kind not in kinds or arrays[key].shape != shape:
+            raise bad(f"{key} is {arrays[key].dtype} {arrays[key].shape}, expected shape {shape} "
+                      f"(from the {n} episode lengths and the layout) of dtype kind {kinds}")
     if not np.all((obs >= 0.0) & (obs <= 1.0)):   # NaN fails too
         raise bad("observations outside [0, 1] (or NaN)")
     if actions.min() < 0 or actions.max() >= len(ACTION_NAMES):
         raise bad(f"actions outside 0..{len(ACTION_NAMES) - 1}")
-    if env is not None:
-        _check_same_highway(path, meta["env_config"], obs.shape[1], arrays["seeds"], env)
+    if env is not None:   # the same highway: SAME_MEANING's settings, the observation size
+        recorded, width, want = meta["env_config"], obs.shape[1], env.config
+        wrong = [key for key in SAME_MEANING if recorded.get(key, want[key]) != want[key]]
+        if width != env.observation_space.shape[0] or "n_rays" in wrong:
+            had, seeds = recorded.get("n_rays", width - 6), arrays["seeds"]
+            again = f"python expert.py --n-rays {want['n_rays']}"
+            if np.all(np.diff(seeds) == 1):
+                again += f" --episodes {len(seeds)} --seed {int(seeds[0])}"
+            name = shlex.quote(f"{os.path.splitext(os.path.basename(path))[0]}-"
+                               f"{want['n_rays']}-rays.npz")
+            raise bad(f"observations have {width} values (n_rays={had}) but the env in use "
+                      f"produces {env.observation_space.shape[0]} (n_rays={want['n_rays']}); "
+                      f"record the same episodes with {again} --out {name} and give that file, "
+                      f"or use --n-rays {had}")
+        if wrong:
+            raise bad(f"recorded on a highway with {wrong[0]}={recorded[wrong[0]]!r}; the env "
+                      f"in use has {wrong[0]}={want[wrong[0]]!r}, so states and actions would "
+                      "not mean the same")
     return Demonstrations(
         observations=obs.astype(np.float32), actions=actions.astype(np.int64),
         lengths=lengths.astype(np.int64), seeds=arrays["seeds"].astype(np.int64),
         collided=arrays["collided"].astype(bool),
         metrics={k: arrays[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta=meta)
-
-
-def _check_same_highway(path, recorded, width, seeds, env):
-    """ValueError unless demonstrations of ``width`` values an observation, recorded on a
-    highway of config ``recorded``, mean the same on ``env``; the advice re-records them."""
-    if width != env.observation_space.shape[0]:
-        had, wanted = recorded.get("n_rays", width - 6), env.config["n_rays"]
-        again = f"python expert.py --n-rays {wanted}"
-        if len(seeds) and np.all(np.diff(seeds) == 1):
-            again += f" --episodes {len(seeds)} --seed {int(seeds[0])}"
-        stem = os.path.splitext(os.path.basename(path))[0]
-        raise ValueError(f"{path!r}: observations have {width} values (recorded with "
-                         f"n_rays={had}) but the env in use produces "
-                         f"{env.observation_space.shape[0]} (n_rays={wanted}); record the same "
-                         f"episodes with {again} --out {shlex.quote(f'{stem}-{wanted}-rays.npz')}"
-                         f" and give that file, or use --n-rays {had}")
-    for key in SAME_MEANING:
-        if key in recorded and recorded[key] != env.config[key]:
-            raise ValueError(f"{path!r}: recorded on a highway with {key}={recorded[key]!r}; "
-                             f"the env in use has {key}={env.config[key]!r}, so the states "
-                             "and actions would not mean the same")
 
 
 # ---------- Comparison table and command line
@@ -427,67 +403,50 @@ TABLE_METRICS = (("speed", "mean speed km/h"), ("lane_changes", "lane changes"),
 
 def summarize(metrics):
     """{name: (mean, std)} over episodes; collisions as a rate per 100 episodes."""
-    out = {}
-    for key, _ in TABLE_METRICS:
-        values = np.asarray(metrics[key], dtype=np.float64) * (100.0 if key == "collision" else 1)
-        out[key] = (float(values.mean()), float(values.std()))
-    return out
+    scaled = {key: np.asarray(metrics[key], dtype=np.float64) * (100.0 if key == "collision" else 1)
+              for key, _ in TABLE_METRICS}
+    return {key: (float(values.mean()), float(values.std())) for key, values in scaled.items()}
 
 
 def format_table(rows):
     """rows: list of (name, summarize(...) dict) → a text table with mean ± std cells."""
-    header = f"{'policy':14s}" + "".join(f"{label:>22s}" for _, label in TABLE_METRICS)
-    lines = [header]
-    for name, summary in rows:
-        cells = "".join(f"{summary[k][0]:>13.2f} ± {summary[k][1]:<6.2f}" for k, _ in TABLE_METRICS)
-        lines.append(f"{name:14s}{cells}")
+    lines = [f"{'policy':14s}" + "".join(f"{label:>22s}" for _, label in TABLE_METRICS)]
+    lines += [f"{name:14s}" + "".join(f"{s[k][0]:>13.2f} ± {s[k][1]:<6.2f}"
+                                      for k, _ in TABLE_METRICS) for name, s in rows]
     return "\n".join(lines)
 
 
 def main(argv=None):
     parser = OneLineParser(prog="expert.py", description="Record, watch or measure the expert.")
-    parser.add_argument("--episodes", type=number_in(int, 1, 10**4), default=None,
-                        help="episodes to record (1 to 10000; default 20)")
-    parser.add_argument("--out", default=None,
-                        help="the new file to write the demonstrations to (default demos.npz); "
-                        "an existing one is never replaced")
-    parser.add_argument("--seed", type=SEED, default=0,
-                        help=f"episode i uses env seed SEED + i (SEED from 0 to {SEED_MAX})")
-    parser.add_argument("--n-rays", type=number_in(int, 1, MAX_RAYS), default=DEFAULTS["n_rays"],
-                        help=f"LIDAR rays of the highway (default {DEFAULTS['n_rays']}; "
-                        "python ailrs.py's experiment uses 16)")
-    parser.add_argument("--watch", action="store_true", help="show the expert driving instead")
-    parser.add_argument("--fps", type=frames_per_second, default=None,
-                        help="frames a second for --watch (default 8; 0: no pause; else 0.1 "
-                        "to 1000)")
-    parser.add_argument("--compare", type=number_in(int, 1, 10**4), metavar="N",
-                        help="measure expert, keep-lane and random over N episodes")
+    add = parser.add_argument
+    add("--episodes", type=number_in(int, 1, 10**4), help="episodes to record (default 20)")
+    add("--out", help="the new file to record to (default demos.npz; never replaced)")
+    add("--seed", type=SEED, default=0, help=f"episode i uses env seed SEED + i (0 to {SEED_MAX})")
+    add("--n-rays", type=number_in(int, 1, MAX_RAYS), default=DEFAULTS["n_rays"],
+        help=f"LIDAR rays (default {DEFAULTS['n_rays']}; ailrs.py's experiment uses 16)")
+    add("--watch", action="store_true", help="show the expert driving instead")
+    add("--fps", type=frames_per_second, help="frames a second for --watch (default 8; 0: no "
+        "pause; else 0.1 to 1000)")
+    add("--compare", type=number_in(int, 1, 10**4), metavar="N",
+        help="measure expert, keep-lane and random over N episodes")
     args = parser.parse_args(argv)
-    highway = dict(n_rays=args.n_rays)
     # Each way of running takes its own flags, and none that it would ignore.
     mode = "--watch" if args.watch else "--compare" if args.compare is not None else None
     uses = {"--watch": ["--fps"], "--compare": ["--compare"], None: ["--episodes", "--out"]}
-    given = {"--episodes": args.episodes, "--out": args.out, "--compare": args.compare,
-             "--fps": args.fps}
-    ignored = [flag for flag, value in given.items() if value is not None
-               and flag not in uses[mode]]
+    ignored = [flag for flag in ("--episodes", "--out", "--compare", "--fps")
+               if getattr(args, flag[2:]) is not None and flag not in uses[mode]]
     if ignored:
         parser.error(f"{mode or 'recording'} takes no {' or '.join(ignored)} ("
                      f"{'it' if len(ignored) == 1 else 'they'} would be ignored)")
-
+    env = Highway(render_mode="ansi" if args.watch else None, n_rays=args.n_rays)
     if args.watch:
-        env = Highway(render_mode="ansi", **highway)
         play(env, Expert.for_env(env), seed=args.seed, fps=8.0 if args.fps is None else args.fps,
              label="expert")
         return 0
-
     if args.compare is not None:
-        env = Highway(**highway)
-        rows = []
-        for name, policy in (("expert", Expert.for_env(env)), ("keep lane", keep_lane),
-                             ("random", RandomPolicy(args.seed))):
-            demos = record(env, policy, args.compare, args.seed)
-            rows.append((name, summarize(demos.metrics)))
+        rows = [(name, summarize(record(env, policy, args.compare, args.seed).metrics))
+                for name, policy in (("expert", Expert.for_env(env)), ("keep lane", keep_lane),
+                                     ("random", RandomPolicy(args.seed)))]
         print(f"{args.compare} episodes each, env seeds {args.seed}..{args.seed + args.compare - 1}"
               f", default highway ({env.config['episode_seconds']:g} s episodes"
               + (f", {args.n_rays} rays)" if args.n_rays != DEFAULTS["n_rays"] else ")"))
@@ -496,13 +455,10 @@ def main(argv=None):
 
     out = "demos.npz" if args.out is None else args.out
     episodes = 20 if args.episodes is None else args.episodes
-    if not os.path.basename(out):
-        parser.error(f"--out {out!r} must name a file, such as demos.npz")
     if os.path.lexists(out):
         parser.error(f"--out {out!r} exists and is never replaced; give a new file name")
-    if not os.path.isdir(os.path.dirname(os.path.abspath(out))):
-        parser.error(f"cannot write --out {out!r}: its folder does not exist")
-    env = Highway(**highway)
+    if not os.path.basename(out) or not os.path.isdir(os.path.dirname(os.path.abspath(out))):
+        parser.error(f"cannot write --out {out!r}: name a new file in a folder that exists")
     start = time.perf_counter()
 
     def progress(i, m):
