@@ -1,16 +1,14 @@
 """The expert driver, its demonstrations, and the project's one file writer and .npz reader.
 
-`Expert` decides from **the observation the learner sees** (the LIDAR and the six extras),
-never the simulator's state, so a learner can match it and "what would the expert do here?"
-can be asked on any state. By priority (`Expert.act`): pass a slower vehicle ahead where the
-side's warning is off and the LIDAR sees that lane clearer (MOBIL's incentive and safety test,
-read off the observation); boxed in, follow it; keep right where the LIDAR sees that lane free
-far enough (32 rays see about 26 m into it, too short: it stays; 360 rays return right); else
-cruise near the top speed. No memory: mid-change (`lateral_offset`) it lets the change run on.
+`Expert` decides from **the observation the learner sees**, never the simulator's state, so a
+learner can match it and "what would the expert do here?" can be asked on any state. By
+priority (`Expert.act`): pass a slower car where the side's warning is off and the LIDAR sees
+that lane clearer (MOBIL's incentive and safety test); boxed in, follow; keep right where the
+LIDAR sees that lane free far enough (32 rays see 26 m into it: too short, it stays; 360 rays
+do); else cruise near the top speed. Mid-change (`lateral_offset`) it lets the change run on.
 
-Demonstrations (`record`, `save`, `load`): one `.npz` of plain arrays (metadata as JSON bytes)
-loaded with ``allow_pickle=False``. `write_atomic` and `read_npz` are the project's one way to
-write a file and to read an .npz (ailrs.py's too).
+Demonstrations (`record`, `save`, `load`): one `.npz` of plain arrays, read without pickle.
+`write_atomic` and `read_npz` are the project's one file writer and one .npz reader.
 
     python expert.py --episodes 20 --n-rays 16 --out demos.npz  # demonstrations for ailrs.py
     python expert.py --watch                          # watch the expert drive
@@ -35,46 +33,40 @@ from highway import (ACCELERATE, ACTION_NAMES, DECELERATE, DEFAULTS, KEEP, LEFT,
 
 VERSION = "0.1.0"
 DEMOS_FORMAT = "ailrs-demonstrations-v2"   # v2: metadata as UTF-8 bytes, no digest
+_NOFOLLOW, _NONBLOCK = getattr(os, "O_NOFOLLOW", 0), getattr(os, "O_NONBLOCK", 0)
 
 
 # ---------- The expert
 class Expert:
-    """A rule-based highway driver reading only the observation. ``config``: the highway's
-    (``env.config``), for the sensor's calibration (n_rays, lidar_range, lane_width,
-    speed_max_kmh); ``block_seconds``: a slower vehicle ahead within 10 m + this many seconds of
-    the ego's speed is worth passing; ``pass_margin`` (m): change lanes only if the other lane
-    is clear this much further ahead; ``cruise_fraction``: accelerate below this fraction of the
-    top speed."""
+    """A rule-based driver reading only the observation; ``config`` is the highway's, for the
+    sensor's calibration. A slower vehicle ahead within 10 m + ``block_seconds`` of the ego's
+    speed is worth passing into a lane clear ``pass_margin`` m further ahead; it accelerates
+    below ``cruise_fraction`` of the top speed."""
 
     def __init__(self, config=None, *, block_seconds=2.5, pass_margin=10.0,
                  cruise_fraction=0.97):
         c = dict(DEFAULTS, **(config or {}))
         self.n_rays, self.lidar_range = int(c["n_rays"]), float(c["lidar_range"])
         self.lane_width = w = float(c["lane_width"])
-        self.road_width = int(c["lanes"]) * w
-        self.speed_max = float(c["speed_max_kmh"]) / 3.6
-        self.block_seconds, self.pass_margin = float(block_seconds), float(pass_margin)
-        self.cruise_fraction = float(cruise_fraction)
+        self.road_width, self.speed_max = int(c["lanes"]) * w, float(c["speed_max_kmh"]) / 3.6
+        self.block_seconds, self.pass_margin, self.cruise_fraction = map(
+            float, (block_seconds, pass_margin, cruise_fraction))
         angles = 2.0 * np.pi * np.arange(self.n_rays) / self.n_rays
         self._cos, self._sin = np.cos(angles), np.abs(np.sin(angles))
         # Forward-facing rays towards each side (0 < α < 90° on the left).
         self._left = np.flatnonzero((np.sin(angles) > 1e-6) & (self._cos > 1e-6))
         self._right = np.flatnonzero((np.sin(angles) < -1e-6) & (self._cos > 1e-6))
-        # The rays nearest straight left and right find the guard rails (exactly abeam when
-        # n_rays is a multiple of 4; within 0.4 % for the ≤ 5° headings of a lane change).
-        self._abeam_left = int(np.argmin(np.abs(angles - np.pi / 2)))
+        self._abeam_left = int(np.argmin(np.abs(angles - np.pi / 2)))   # they see the rails
         self._abeam_right = int(np.argmin(np.abs(angles - 3 * np.pi / 2)))
-        # How far ahead the rays see the next lane without a blind stretch: ray k crosses that
-        # lane's band (see `side_clearance`) from ½w/tan α_k to (1½w − 0.4)/tan α_k ahead;
-        # walk the rays from abeam towards straight ahead while the bands touch.
+        # How far ahead the rays see the next lane with no blind stretch: ray k crosses its band
+        # from ½w/tan α_k to (1½w − 0.4)/tan α_k ahead; walk from abeam while the bands touch.
         horizon = 0.0
         for k in sorted(self._left, key=lambda k: self._cos[k]):
             tan = self._sin[k] / self._cos[k]
-            near = 0.5 * self.lane_width / tan
-            far = min((1.5 * self.lane_width - 0.4) / tan, self.lidar_range * self._cos[k])
-            if horizon and near > horizon:
+            if horizon and 0.5 * self.lane_width / tan > horizon:   # a blind stretch begins
                 break
-            horizon = max(horizon, far)
+            horizon = max(horizon, min((1.5 * self.lane_width - 0.4) / tan,
+                                       self.lidar_range * self._cos[k]))
         self.side_horizon = horizon
 
     @classmethod
@@ -82,10 +74,9 @@ class Expert:
         return cls(env.config, **kwargs)
 
     def lateral_offset(self, obs):
-        """The ego's offset (m) from its lane's centre, read off the guard rails by the rays
-        abeam, or None. If the two distances add up to the road's width, from both; else (a
-        vehicle beside hides a rail) from the side nearer a lane centre (a vehicle's near side
-        lies 0.875 m off any lane centre: never taken for a centred ego's rail)."""
+        """The ego's offset (m) from its lane's centre, off the guard rails seen abeam, or None:
+        from both if they add up to the road's width, else (a vehicle beside hides one) from the
+        side nearer a lane centre (a vehicle's near side lies 0.875 m off any)."""
         to_left = obs[self._abeam_left] * self.lidar_range * self._sin[self._abeam_left]
         to_right = obs[self._abeam_right] * self.lidar_range * self._sin[self._abeam_right]
         if abs(to_left + to_right - self.road_width) < 0.4:
@@ -104,24 +95,20 @@ class Expert:
         lateral = d * self._sin[rays]
         in_lane = ((d < self.lidar_range - 1e-6) & (lateral >= 0.5 * self.lane_width)
                    & (lateral <= 1.5 * self.lane_width - 0.4))
-        if not in_lane.any():
-            return math.inf
-        return float(np.min(d[in_lane] * self._cos[rays][in_lane]))
+        return float(np.min(d[in_lane] * self._cos[rays][in_lane])) if in_lane.any() else math.inf
 
     def act(self, obs):
         """The expert's action (an int of `highway`'s action set) for one observation."""
         obs = np.asarray(obs)
         if obs.shape != (self.n_rays + len(OBSERVATION_EXTRAS),):
-            raise ValueError(f"observation must have shape ({self.n_rays + 6},) for "
-                             f"n_rays={self.n_rays}; got {obs.shape}")
+            raise ValueError(f"observation must have shape ({self.n_rays + 6},); got {obs.shape}")
         left_warning, right_warning, front_warning, forward, forward_speed, own_speed = obs[-6:]
         gap = forward * self.lidar_range if forward < 1.0 else math.inf
         offset = self.lateral_offset(obs)
         settled = offset is not None and abs(offset) < 0.3
         block_distance = 10.0 + self.block_seconds * (own_speed * self.speed_max)
         blocked = front_warning or (gap < block_distance and forward_speed < self.cruise_fraction)
-        if settled and blocked:
-            # 1. Pass: the side lane must be safe now (warning off) and better (clearer ahead).
+        if settled and blocked:   # 1. pass where the side is safe (warning off) and clearer
             if not left_warning and self.side_clearance(obs, self._left) > gap + self.pass_margin:
                 return LEFT
             if not right_warning and self.side_clearance(obs, self._right) > gap + self.pass_margin:
@@ -153,15 +140,13 @@ class RandomPolicy:
         return int(self.rng.integers(len(ACTION_NAMES)))
 
 
-# ---------- Metrics of an episode
 METRICS = ("speed", "lane_changes", "lane_change_decisions", "lane_change_reward", "overtakes",
            "violations", "collision", "return", "length", "distance")
 
 
 def episode_metrics(infos, rewards):
-    """Per-episode metrics from the episode's step infos and rewards: speed the mean speed in
-    km/h (distance over time), lane_change_reward the sum of the lane-change reward terms (the
-    paper's "rewards of lane changes"), return the env return."""
+    """Per-episode metrics from its step infos and rewards: speed (km/h) is distance over time,
+    lane_change_reward the sum of the lane-change terms (the paper's), return the env return."""
     last = infos[-1]
     return {"speed": last["distance"] / max(last["time"], 1e-9) * 3.6,
             **{k: last[k] for k in ("lane_changes", "lane_change_decisions")},
@@ -172,10 +157,9 @@ def episode_metrics(infos, rewards):
 
 
 def run_episodes(env, policy, seeds):
-    """Episodes of ``policy`` from env seeds ``seeds``, all at once in a batch of ``env``'s
-    configuration: [(obs, actions, metrics)], as `run_episode` gives them one by one.
-    ``policy`` has ``act_batch(observations (B, n)) → actions (B,)`` (as `ailrs.LinearPolicy`),
-    or is a callable obs → action without state between calls (not `RandomPolicy`)."""
+    """[(obs, actions, metrics)] of ``policy`` from env seeds ``seeds`` in one batch of ``env``'s
+    configuration, as `run_episode` gives them. ``policy`` has ``act_batch`` (observations (B, n)
+    → actions (B,)) or is a callable obs → action without state (not `RandomPolicy`)."""
     act_batch = getattr(policy, "act_batch", None)
 
     def act(obs, running):   # a callable's actions as it gives them (the highway refuses 3.9)
@@ -200,9 +184,6 @@ def run_episode(env, policy, seed):
 
 
 # ---------- Files: the project's one way to write a file, and its one .npz reader
-_NOFOLLOW, _NONBLOCK = getattr(os, "O_NOFOLLOW", 0), getattr(os, "O_NONBLOCK", 0)
-
-
 def write_atomic(path, write, *, exclusive=False):
     """Write ``path``: ``write(f)`` fills a new temporary file (binary; mkstemp's O_EXCL) in its
     folder, fsynced and ``os.replace``d onto ``path``, which so holds the old file or the whole
@@ -232,16 +213,14 @@ def write_atomic(path, write, *, exclusive=False):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(leftover)
         if isinstance(error, OSError) and error.filename != path:
-            raise OSError(error.errno, f"cannot write it ({error.strerror or error})",
-                          path) from None
+            raise OSError(error.errno, f"cannot write ({error.strerror or error})", path) from None
         raise
 
 
 def read_npz(path):
-    """Every array of the .npz file ``path``, {name: ndarray}: opened with O_NONBLOCK (a fifo
-    never blocks), fstat-checked to be a regular file, read with ``allow_pickle=False``. Any
-    problem (missing, not a regular file, not an .npz, damaged, truncated, an object array):
-    a ValueError of one line naming ``path``."""
+    """{name: array} of the .npz ``path``: opened O_NONBLOCK (a fifo never blocks), fstat-checked
+    regular, read with ``allow_pickle=False``. Any problem (missing, not a regular file, damaged,
+    truncated, an object array, ...): a ValueError of one line naming ``path``."""
     path = os.fspath(path)
     try:
         fd = os.open(path, os.O_RDONLY | _NONBLOCK | getattr(os, "O_BINARY", 0))
@@ -334,29 +313,22 @@ def save(path, demos):
 
 
 def load(path, env=None):
-    """The `Demonstrations` `save` wrote to ``path`` (`read_npz`), checked: the arrays, dtypes
-    and shapes, episode lengths (each >= 1) summing to T, observations in [0, 1], actions in
-    the action set; with ``env``, its observation size and SAME_MEANING settings must be the
-    recorded ones. Any problem: a ValueError of one line naming ``path``."""
+    """The `Demonstrations` `save` wrote to ``path``, checked: arrays, dtypes, shapes, lengths
+    (>= 1) summing to T, observations in [0, 1], actions in range; with ``env``, its observation
+    size and SAME_MEANING settings. Any problem: a ValueError of one line naming ``path``."""
     path = os.fspath(path)
-    arrays = read_npz(path)
-
-    def bad(what):
-        return ValueError(f"{path!r}: {what}")
-
-    missing = [key for key in _DTYPES if key not in arrays]
-    if missing:
-        raise bad(f"not a demonstrations file (missing arrays {missing})")
+    arrays, bad = read_npz(path), lambda what: ValueError(f"{path!r}: {what}")
+    if any(key not in arrays for key in _DTYPES):
+        raise bad(f"not a demonstrations file (no {[k for k in _DTYPES if k not in arrays]})")
     try:
         meta = json.loads(arrays["meta"].tobytes().decode("utf-8"))
     except (ValueError, RecursionError):   # not UTF-8, not JSON
         raise bad("its metadata is not JSON text") from None
-    if not (isinstance(meta, dict) and meta.get("format") == DEMOS_FORMAT
-            and isinstance(meta.get("env_config"), dict)
-            and isinstance(meta.get("observation_layout"), list)):
+    if not (isinstance(meta, dict) and meta.get("format") == DEMOS_FORMAT and isinstance(
+            meta.get("env_config"), dict) and isinstance(meta.get("observation_layout"), list)):
         raise bad(f"not a {DEMOS_FORMAT} file (its metadata)")
     obs, actions, lengths = arrays["observations"], arrays["actions"], arrays["lengths"]
-    if lengths.dtype.kind not in "iu" or lengths.ndim != 1 or not len(lengths) or min(lengths) < 1:
+    if lengths.dtype.kind not in "iu" or lengths.ndim != 1 or not len(lengths) or lengths.min() < 1:
         raise bad("lengths must hold each episode's length, a whole number >= 1")
     t, n = int(lengths.sum()), len(lengths)
     shapes = dict(meta=arrays["meta"].shape[:1], observations=(t, len(meta["observation_layout"])),
@@ -388,11 +360,10 @@ def load(path, env=None):
             raise bad(f"recorded on a highway with {wrong[0]}={recorded[wrong[0]]!r}; the env "
                       f"in use has {wrong[0]}={want[wrong[0]]!r}, so states and actions would "
                       "not mean the same")
-    return Demonstrations(
-        observations=obs.astype(np.float32), actions=actions.astype(np.int64),
-        lengths=lengths.astype(np.int64), seeds=arrays["seeds"].astype(np.int64),
-        collided=arrays["collided"].astype(bool),
-        metrics={k: arrays[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta=meta)
+    return Demonstrations(obs.astype(np.float32), actions.astype(np.int64),
+                          lengths.astype(np.int64), arrays["seeds"].astype(np.int64),
+                          arrays["collided"].astype(bool),
+                          {k: arrays[f"metric_{k}"].astype(np.float64) for k in METRICS}, meta)
 
 
 # ---------- Comparison table and command line
@@ -425,19 +396,16 @@ def main(argv=None):
     add("--n-rays", type=number_in(int, 1, MAX_RAYS), default=DEFAULTS["n_rays"],
         help=f"LIDAR rays (default {DEFAULTS['n_rays']}; ailrs.py's experiment uses 16)")
     add("--watch", action="store_true", help="show the expert driving instead")
-    add("--fps", type=frames_per_second, help="frames a second for --watch (default 8; 0: no "
-        "pause; else 0.1 to 1000)")
-    add("--compare", type=number_in(int, 1, 10**4), metavar="N",
-        help="measure expert, keep-lane and random over N episodes")
+    add("--fps", type=frames_per_second, help="frames a second for --watch (default 8; 0: none)")
+    add("--compare", type=number_in(int, 1, 10**4), metavar="N", help="expert vs baselines, N ep.")
     args = parser.parse_args(argv)
     # Each way of running takes its own flags, and none that it would ignore.
-    mode = "--watch" if args.watch else "--compare" if args.compare is not None else None
-    uses = {"--watch": ["--fps"], "--compare": ["--compare"], None: ["--episodes", "--out"]}
-    ignored = [flag for flag in ("--episodes", "--out", "--compare", "--fps")
-               if getattr(args, flag[2:]) is not None and flag not in uses[mode]]
+    mode = "--watch" if args.watch else "--compare" if args.compare is not None else "recording"
+    uses = {"--watch": ["fps"], "--compare": ["compare"], "recording": ["episodes", "out"]}[mode]
+    ignored = [f"--{key}" for key in ("episodes", "out", "compare", "fps")
+               if getattr(args, key) is not None and key not in uses]
     if ignored:
-        parser.error(f"{mode or 'recording'} takes no {' or '.join(ignored)} ("
-                     f"{'it' if len(ignored) == 1 else 'they'} would be ignored)")
+        parser.error(f"{mode} takes no {' or '.join(ignored)} (it would be ignored)")
     env = Highway(render_mode="ansi" if args.watch else None, n_rays=args.n_rays)
     if args.watch:
         play(env, Expert.for_env(env), seed=args.seed, fps=8.0 if args.fps is None else args.fps,
@@ -449,12 +417,11 @@ def main(argv=None):
                                      ("random", RandomPolicy(args.seed)))]
         print(f"{args.compare} episodes each, env seeds {args.seed}..{args.seed + args.compare - 1}"
               f", default highway ({env.config['episode_seconds']:g} s episodes"
-              + (f", {args.n_rays} rays)" if args.n_rays != DEFAULTS["n_rays"] else ")"))
-        print(format_table(rows))
+              + (f", {args.n_rays} rays)" if args.n_rays != DEFAULTS["n_rays"] else ")"),
+              format_table(rows), sep="\n")
         return 0
 
-    out = "demos.npz" if args.out is None else args.out
-    episodes = 20 if args.episodes is None else args.episodes
+    out, episodes = "demos.npz" if args.out is None else args.out, args.episodes or 20
     if os.path.lexists(out):
         parser.error(f"--out {out!r} exists and is never replaced; give a new file name")
     if not os.path.basename(out) or not os.path.isdir(os.path.dirname(os.path.abspath(out))):
@@ -462,17 +429,15 @@ def main(argv=None):
     start = time.perf_counter()
 
     def progress(i, m):
-        print(f"episode {i + 1:3d}/{episodes}  seed {args.seed + i}  steps {m['length']:3d}"
-              f"  speed {m['speed']:5.1f} km/h  lane changes {m['lane_changes']:2d}  "
-              f"overtakes {m['overtakes']:2d}  {'COLLISION' if m['collision'] else 'ok'}",
-              flush=True)
+        print(f"episode {i + 1:3d}/{episodes}  seed {args.seed + i}  steps {m['length']:3d}  speed "
+              f"{m['speed']:5.1f} km/h  lane changes {m['lane_changes']:2d}  overtakes "
+              f"{m['overtakes']:2d}  {'COLLISION' if m['collision'] else 'ok'}", flush=True)
 
     demos = record(env, Expert.for_env(env), episodes, args.seed, progress=progress)
     try:
         save(out, demos)
     except FileExistsError:
-        parser.error(f"--out {out!r} appeared while the episodes were recorded and is never "
-                     "replaced; give a new file name")
+        parser.error(f"--out {out!r} appeared while recording and is never replaced; run again")
     s = summarize(demos.metrics)
     print(f"saved {len(demos)} episodes, {len(demos.actions)} (state, action) pairs to "
           f"{out} in {time.perf_counter() - start:.1f} s: mean speed {s['speed'][0]:.1f} "

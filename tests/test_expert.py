@@ -234,7 +234,8 @@ def changed(demos, change):
 
 
 @pytest.mark.parametrize("change,match", [
-    ("missing", "missing arrays"), ("obs_int", "observations is int64"), ("nan", "NaN"),
+    ("missing", r"not a demonstrations file \(no \['actions'\]\)"),
+    ("obs_int", "observations is int64"), ("nan", "NaN"),
     ("range", "outside \\[0, 1\\]"), ("bad_action", "actions outside"),
     ("lengths", "observations is float32"), ("zero_length", "lengths must"),
     ("seeds", r"seeds is int64 \(2,\)"), ("short_actions", "actions is int64"),
@@ -417,7 +418,7 @@ def test_cli_out_appearing_while_recording_is_not_replaced(tmp_path, monkeypatch
 
     monkeypatch.setattr(expert, "record", record_then_someone_writes)
     r = run_cli_here("--episodes", "1", "--out", str(out))
-    assert r.returncode == 2 and "appeared while the episodes were recorded" in r.stderr
+    assert r.returncode == 2 and "appeared while recording" in r.stderr
     assert out.read_bytes() == b"theirs" and os.listdir(tmp_path) == ["d.npz"]
 
 
