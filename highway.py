@@ -48,11 +48,8 @@ Observation: float32 vector of ``n_rays + 6`` values, each in [0, 1]::
     n_rays + 4    forward vehicle speed / speed_max_kmh, capped at 1; 1 if none within range
     n_rays + 5    own speed / speed_max_kmh, capped at 1
 
-(the extras: `observation_extras`; the LIDAR: lidar.py)
-
-The lanes are the lanes that hold the ego's centre. The warnings, the forward vehicle and the
-own speed come from the simulator's state (the paper's simulator provides them the same way);
-the rest is LIDAR.
+The lanes are those that hold the ego's centre. The extras (`observation_extras`) come from
+the simulator's state, as the paper's simulator provides them; the rest is LIDAR (lidar.py).
 
 Reward (for evaluation only; imitation never sees it), per decision step (`paper_reward`)::
 
@@ -63,65 +60,35 @@ Reward (for evaluation only; imitation never sees it), per decision step (`paper
     violation     −0.1 per lane change towards a road edge
     collision     −10 when the ego touches another vehicle (pymunk's collision detection)
 
-``info`` holds those terms (``reward_longitudinal``, ``reward_lane_change``,
-``reward_overtake``, ``reward_violation``, ``reward_collision``) and running counters since
-the reset: ``lane_changes``, ``lane_change_decisions`` (LEFT / RIGHT decisions that were not
-violations), ``overtakes``, ``violations``,
-``collision`` (bool), ``distance`` (m), ``speed`` (km/h), ``set_speed`` (km/h), ``lane``, ``time``.
+``info`` holds those terms (REWARD_TERMS) and counters since the reset: ``lane_changes``,
+``lane_change_decisions`` (LEFT / RIGHT decisions that were not violations), ``overtakes``,
+``violations``, ``collision`` (bool), ``distance`` (m), ``speed`` and ``set_speed`` (km/h),
+``lane``, ``time``.
 
 Traffic keeps a constant density around the ego: a vehicle more than ``traffic_behind`` metres
-behind the ego is moved ahead to the far end of the window, one more than ``traffic_ahead``
-ahead is moved behind (up to RESPAWN_SPREAD = 40 m inside the window's other end), each only
-into a lane with RESPAWN_GAP = 25 m free around it (else it waits, and is tried again the next
-step). Both landing zones lie beyond the LIDAR's range (the
-config is checked for it), so nobody pops up in view, and slowing down does not empty the road.
+behind it is moved ahead to the far end of the window, one more than ``traffic_ahead`` ahead is
+moved behind (up to RESPAWN_SPREAD = 40 m inside the window's other end), each only into a lane
+with RESPAWN_GAP = 25 m free around it (else it is tried again the next step). Both landing
+zones lie beyond the LIDAR's range (the config is checked for it): nobody pops up in view, and
+slowing down does not empty the road.
 
-Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep, the numpy state
-with a leading episode axis and each episode in its own pymunk space, and `Highway` is a batch
-of one. Episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)``
-stepped with the same actions; the trainer runs its rollouts that way (``env.batch_of(B)``),
-through the one batched episode loop, `HighwayBatch.run_episodes`.
+Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep (the numpy state
+with a leading episode axis, each episode in its own pymunk space); `Highway` is a batch of one.
+Episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)`` stepped
+with the same actions; the trainer's rollouts run so (``env.batch_of(B)``, `run_episodes`).
 
-Where each part is, top to bottom::
-
-    the configuration         DEFAULTS, CONFIG_RANGES (what each setting may be, with the MAX_*
-                              bounds on every size), check_config
-    the traffic at reset      reset_slots, reset_traffic, place_scene (a hand-built scene)
-    the spaces and actions    Discrete, Box (gymnasium's, without gymnasium), _checked_action
-    the traffic models        IDM: idm_acceleration. MOBIL (Kesting, Treiber & Helbing 2007):
-                              mobil_incentive (its incentive criterion, politeness 0, gain
-                              > Δa_th), mobil_safety_criterion (the new follower brakes no
-                              harder than b_safe; beyond MOBIL, neither does the changing car),
-                              and mobil_gain (both, for one side)
-    the reward                paper_reward
-    the observation           observation_extras (the LIDAR: lidar.py)
-    the world                 HighwayBatch (the state, reset and step), render_ansi (text),
-                              PymunkWorld (pymunk's side: collisions), Highway (one episode)
-    gymnasium                 register_gymnasium, gymnasium_env, gymnasium_vector_env
-    the command line          main (``python highway.py``), play, run_command_line
-
-A decision step is `HighwayBatch.step`: its actions are checked (`_checked_actions`), then five
-phases run, each a method followed by its helpers::
-
-    1. the supervisor's decision   _supervisor_decision (the set-speed, and lane changes:
-                                   _command_lane_changes)
-    2. the other drivers           _traffic_decisions: traffic that left the window comes back
-                                   (_recycle_traffic), every vehicle finds its leader
-                                   (_find_leaders, which phase 3's IDM follows), MOBIL once a
-                                   second (_traffic_lane_changes: mobil_gain for each side,
-                                   then the incentive criterion on the better one)
-    3. the physics substeps        _physics (IDM: idm_acceleration; the lane-change manoeuvre:
-                                   _physics_substep, _lateral_position, smoothstep; collisions:
-                                   _sync_needed and PymunkWorld); it also finds the vehicles
-                                   passed
-    4. the outcome                 _outcome (the counters: lane changes, overtakes; the reward:
-                                   paper_reward; termination)
-    5. the observation             _observations (the LIDAR, then observation_extras), then
-                                   the info (_info)
+Top to bottom: the configuration (DEFAULTS, CONFIG_RANGES: what each setting may be, with the
+MAX_* bound of every size; check_config), the traffic at reset, the spaces, the traffic models
+(IDM; MOBIL after Kesting, Treiber & Helbing 2007: its incentive at politeness 0 and its safety
+criterion), the reward, the observation's extras, the world (HighwayBatch, render_ansi,
+PymunkWorld, Highway), gymnasium, the command line. A decision step (`HighwayBatch.step`) runs
+five phases, each a method followed by its helpers: 1. the supervisor's decision, 2. the other
+drivers (recycling, leaders, MOBIL once a second), 3. the physics substeps (IDM, the lane-change
+manoeuvre, pymunk's collisions), 4. the outcome (counters, reward, termination), 5. the
+observation and the info.
 
 Importing this module does one thing: where gymnasium is already imported, it registers
-``ailrs/Highway-v0`` in gymnasium's registry (`register_gymnasium`), so that
-``gymnasium.make("highway:ailrs/Highway-v0")`` works with no call. It never imports gymnasium.
+``ailrs/Highway-v0`` in gymnasium's registry (`register_gymnasium`). It never imports gymnasium.
 
 Run ``python highway.py`` to watch a short drive in the terminal.
 """
@@ -182,12 +149,11 @@ CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100
 # The configuration: every setting's default, what it may be, and the checks
 # ----------------------------------------------------------------------------------------------
 def number_in(kind, low, high=None, *, above=False):
-    """The one range rule of every module's settings and sizes: a finite `kind` (int or float)
-    from `low` (excluded if `above`) up to `high` (None: no upper bound). The result parses a
-    command-line text (an argparse type); its `accepts(value)` tells whether a value is allowed,
-    `check(name, value)` returns it as `kind` or raises a ValueError naming `name` and the range,
-    and `allowed` says the range in words. A whole number is an int or numpy integer, never a
-    bool; a number may also be a float."""
+    """The one range rule of every setting and size: a finite `kind` (int or float) from `low`
+    (excluded if `above`) to `high` (None: no bound). The result is an argparse type; its
+    `accepts(value)` tells whether a value is allowed, `check(name, value)` returns it as `kind`
+    or raises a ValueError naming `name` and the range, `allowed` says the range in words. A
+    whole number is an int or numpy integer, never a bool; a number may also be a float."""
     noun = "a whole number" if kind is int else "a number"
     shown = (str if kind is int else "{:g}".format)
     allowed = f"{noun} {'>' if above else '>='} {shown(low)}"
@@ -241,21 +207,16 @@ DEFAULTS = dict(
     traffic_ahead=250.0,     # m, traffic window ahead of the ego
 )
 
-# The upper bound of every size, checked before anything is allocated (10**9 LIDAR rays would
-# take 7 GiB, a million lanes the constructor hours).
-MAX_RAYS = 3600          # one ray every 0.1°
-MAX_LANES = 100          # more lanes than any highway has
-MAX_VEHICLES = 1000      # other vehicles an episode (the leader search is O(vehicles²))
-MAX_BATCH = 10**4        # episodes of a HighwayBatch or vector env (about 0.3 MB each)
-# Sizes that bound each other in a batch: its vehicles, the egos included (4 to 16 KB each in
-# pymunk), and the pairs of vehicles of an episode its leader search compares (about 40 B each):
-# each size within its bound does not make their product fit.
-MAX_BATCH_VEHICLES = 2 * 10**5
-MAX_BATCH_PAIRS = 25 * 10**6
+# The bound of every size, checked (check_config) before anything is allocated: 10**9 rays would
+# take 7 GiB, a million lanes the constructor hours. A batch's vehicles (4 to 16 KB each in
+# pymunk) and the pairs its leader search compares (40 B each) have bounds of their own: each
+# size within its bound does not make their product fit.
+MAX_RAYS, MAX_LANES, MAX_VEHICLES, MAX_BATCH = 3600, 100, 1000, 10**4
+MAX_BATCH_VEHICLES, MAX_BATCH_PAIRS = 2 * 10**5, 25 * 10**6
 _KMH = number_in(float, 0.0, 1000.0, above=True)
 _METRES = number_in(float, 0.0, 10**4, above=True)   # each side of the traffic window
-# What each setting may be, in the one range rule (`check_config`): besides the sizes, every
-# duration, distance and rate is bounded too, so that no step or reset runs for ever.
+# What each setting, and each size of a batch, may be; every duration, distance and rate is
+# bounded too, so that no step or reset runs for ever.
 CONFIG_RANGES = dict(
     lanes=number_in(int, 2, MAX_LANES), vehicles=number_in(int, 0, MAX_VEHICLES),
     physics_hz=number_in(int, 1, 1000), decision_hz=number_in(int, 1, 1000),
@@ -267,25 +228,30 @@ CONFIG_RANGES = dict(
     lane_change_seconds=number_in(float, 0.0, 3600.0, above=True),
     traffic_kmh=_KMH,        # each of (low, high)
     traffic_behind=_METRES, traffic_ahead=_METRES,
+    # a batch: its episodes, its vehicles (the egos included), its leader search's pairs
+    size=number_in(int, 1, MAX_BATCH), batch_vehicles=number_in(int, 1, MAX_BATCH_VEHICLES),
+    batch_pairs=number_in(int, 1, MAX_BATCH_PAIRS),
 )
 
 
-def check_config(c):
-    """ValueError naming the first setting of the config `c` (DEFAULTS with changes) that is not
-    allowed, and what is: an unknown key, a value outside CONFIG_RANGES, or settings that do
-    not agree."""
+def check_config(c, size=1):
+    """ValueError naming the first setting of the config `c` (DEFAULTS with changes), or size
+    of a batch of `size` episodes, that is not allowed, and what is: an unknown key, a value
+    outside CONFIG_RANGES, or settings that do not agree."""
     unknown = sorted(set(c) - set(DEFAULTS))
     if unknown:
         raise ValueError(f"unknown config keys {unknown}; allowed: {sorted(DEFAULTS)}")
-    for key, rule in CONFIG_RANGES.items():
+    rule = CONFIG_RANGES
+    size = rule["size"].check("size (the number of episodes)", size)
+    for key in DEFAULTS:
         if key == "traffic_kmh":
             lo_hi = c[key]
             if not (isinstance(lo_hi, (tuple, list, np.ndarray)) and len(lo_hi) == 2
-                    and all(map(rule.accepts, lo_hi)) and lo_hi[0] <= lo_hi[1]):
+                    and all(map(_KMH.accepts, lo_hi)) and lo_hi[0] <= lo_hi[1]):
                 raise ValueError(f"traffic_kmh must be (low, high) with low <= high, each "
-                                 f"{rule.allowed}; got {lo_hi!r}")
+                                 f"{_KMH.allowed}; got {lo_hi!r}")
         elif not (key == "episode_distance" and c[key] is None):
-            rule.check(key, c[key])
+            rule[key].check(key, c[key])
     if c["physics_hz"] % c["decision_hz"]:
         raise ValueError(f"physics_hz ({c['physics_hz']}) must be a whole multiple of "
                          f"decision_hz ({c['decision_hz']})")
@@ -307,6 +273,12 @@ def check_config(c):
             f"(one per {SPAWN_SPACING:g} m of lane in the "
             f"{c['traffic_behind'] + c['traffic_ahead']:g} m traffic window, "
             "minus the ego's clearance)")
+    n = int(c["vehicles"]) + 1
+    rule["batch_vehicles"].check(f"size × (vehicles + 1), the batch's vehicles ({size} × {n})",
+                                 size * n)
+    rule["batch_pairs"].check(f"size × (vehicles + 1)², the pairs its leader search compares "
+                              f"({size} × {n}²)", size * n * n)
+    return size
 
 
 def reset_slots(c, ego_lane):
@@ -624,7 +596,6 @@ class HighwayBatch:
 
     # ------------------------------------------------------------------ the state
     def __init__(self, size, render_mode=None, **config):
-        self.size = number_in(int, 1, MAX_BATCH).check("size (the number of episodes)", size)
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
         problem = pymunk_problem()
@@ -632,14 +603,7 @@ class HighwayBatch:
             raise RuntimeError(problem)
         self.render_mode = render_mode
         self.config = c = dict(DEFAULTS, **config)
-        check_config(c)
-        per_episode = int(c["vehicles"]) + 1
-        number_in(int, 1, MAX_BATCH_VEHICLES).check(
-            f"size × (vehicles + 1), the batch's vehicles ({self.size} × {per_episode})",
-            self.size * per_episode)
-        number_in(int, 1, MAX_BATCH_PAIRS).check(
-            f"size × (vehicles + 1)², the pairs its leader search compares ({self.size} × "
-            f"{per_episode}²)", self.size * per_episode ** 2)
+        self.size = check_config(c, size)   # every size, before anything is built
         self.lanes = int(c["lanes"])
         self.n_vehicles = int(c["vehicles"])
         self.substeps = int(c["physics_hz"]) // int(c["decision_hz"])
