@@ -352,10 +352,8 @@ class Discrete:
     """The integers {0, ..., n − 1}, like ``gymnasium.spaces.Discrete``."""
 
     def __init__(self, n, seed=None):
-        self.n = int(n)
-        self.shape = ()
-        self.dtype = np.int64
-        self.np_random = np.random.default_rng(seed)
+        self.n, self.shape, self.dtype = int(n), (), np.int64
+        self.seed(seed)
 
     def seed(self, seed=None):
         self.np_random = np.random.default_rng(seed)
@@ -375,9 +373,8 @@ class Box:
 
     def __init__(self, low, high, shape, dtype=np.float32, seed=None):
         self.low, self.high = float(low), float(high)
-        self.shape = tuple(shape)
-        self.dtype = np.dtype(dtype)
-        self.np_random = np.random.default_rng(seed)
+        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
+        self.seed(seed)
 
     def seed(self, seed=None):
         self.np_random = np.random.default_rng(seed)
@@ -405,27 +402,15 @@ def _as_action(action, n):
     return None
 
 
-def _checked_action(action):
-    """``action`` as a plain int of the action set, else ValueError listing the valid ones."""
-    a = _as_action(action, len(ACTION_NAMES))
-    if a is None:
-        valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
-        raise ValueError(f"action must be one of the ints {valid}; got {action!r}")
-    return a
-
-
 def _checked_actions(actions, active):
-    """``actions`` as an int64 array like `active` (B,); ValueError naming a bad one of an
-    `active` episode."""
+    """``actions``, one per episode (like `active`, (B,)), as an int64 array; a ValueError that
+    lists the valid ones unless each of an `active` episode is an int of the action set."""
     array = np.asarray(actions)
-    if array.shape != active.shape:
-        raise ValueError(f"actions must hold one action per episode ({len(active)}); "
-                         f"got {actions!r}")
-    if array.dtype.kind in "iu" and not np.any(
+    if array.shape != active.shape or array.dtype.kind not in "iu" or np.any(
             active & ((array < 0) | (array >= len(ACTION_NAMES)))):
-        return array.astype(np.int64)
-    for b in np.flatnonzero(active):   # find the culprit, and say what is allowed
-        _checked_action(actions[b])
+        valid = ", ".join(f"{i} {name.upper()}" for i, name in enumerate(ACTION_NAMES))
+        raise ValueError(f"actions must hold one action per episode ({len(active)}), each one "
+                         f"of the ints {valid}; got {actions!r:.200}")
     return array.astype(np.int64)
 
 
@@ -1098,28 +1083,23 @@ def render_ansi(batch, b):
 
 
 class PymunkWorld:
-    """PLUMBING: the pymunk side of a batch. One pymunk space an episode, for the life of the
-    batch, with the guard rails and one box per vehicle (index 0 the ego).
-
-    numpy holds the true state. `sync` copies episodes' poses into their spaces and steps
-    each: every body has zero velocity, so a step moves nothing, but it refreshes the shapes'
-    cached bounding boxes (the LIDAR's segment queries use them) and runs pymunk's collision
-    detection, which sets ``touched[b]`` when episode b's ego touches another vehicle (the
-    batch clears it at reset). The other vehicles are kinematic bodies; the ego is a dynamic
-    body (chipmunk only collides pairs with a dynamic body) with a sensor shape (collisions are
-    reported, never resolved).
-    """
+    """PLUMBING: the pymunk side of a batch: one space an episode, for the batch's life, with
+    the guard rails and one box per vehicle (index 0 the ego). numpy holds the true state;
+    `sync` copies poses into the spaces and steps each. Every body has zero velocity, so a step
+    moves nothing, but it refreshes the cached bounding boxes (the LIDAR's queries use them) and
+    runs the collision detection, which sets ``touched[b]`` when episode b's ego touches
+    another vehicle. The others are kinematic; the ego is a dynamic body (chipmunk collides only
+    pairs with one) with a sensor shape (collisions are reported, never resolved)."""
 
     def __init__(self, size, n_vehicles, road_width, rail_length, dt):
-        self.dt = dt
-        self.n_bodies = n_vehicles + 1
-        self.spaces, self.bodies, self.shapes = [], [], []
-        self._pose_rows, self._pose_buffers = [], []
+        self.dt, self.n_bodies = dt, n_vehicles + 1
+        self.spaces, self.bodies, self.shapes, self._pose_buffers = [], [], [], []
         self.touched = np.zeros(size, dtype=bool)
         rail_filter = pymunk.ShapeFilter(categories=CAT_RAIL)
         fields = pymunk.batch.BodyFields
-        pose_fields = fields.ANGLE | fields.POSITION
+        self._pose_fields = pose_fields = fields.ANGLE | fields.POSITION
         layout = pymunk.batch.get_body_layout(pose_fields)
+        self._col_angle, self._col_x = layout[fields.ANGLE][0], layout[fields.POSITION][0]
         for b in range(size):
             space = pymunk.Space()
             for y in (0.0, road_width):
@@ -1141,13 +1121,14 @@ class PymunkWorld:
                 bodies.append(body)
                 shapes.append(shape)
             space.on_collision(CAT_EGO, CAT_VEHICLE, begin=functools.partial(self._on_touch, b))
-            # The batch API writes records in pymunk's own body order: find each vehicle's row.
+            # The batch API writes records in pymunk's body order: ours first (as in pymunk 7.4),
+            # then the rails' static body, so that `sync` writes every pose in three operations.
             ids = pymunk.batch.Buffer()
             pymunk.batch.get_space_bodies(space, fields.BODY_ID, ids)
             native = list(memoryview(ids.int_buf()).cast("P"))
-            rows = np.array([native.index(body.id) for body in bodies])
-            if np.array_equal(rows, np.arange(len(bodies))):
-                rows = slice(0, len(bodies))  # same rows, faster to write
+            if native[:self.n_bodies] != [body.id for body in bodies]:
+                raise RuntimeError(f"this pymunk's batch API lists the bodies in another order; "
+                                   f"the highway runs on pymunk{PYMUNK_VERSIONS}")
             current = pymunk.batch.Buffer()
             pymunk.batch.get_space_bodies(space, pose_fields, current)
             if b == 0:  # every episode's pose records, in one array (B, bodies, fields)
@@ -1159,31 +1140,18 @@ class PymunkWorld:
             self.spaces.append(space)
             self.bodies.append(bodies)
             self.shapes.append(shapes)
-            self._pose_rows.append(rows)
             self._pose_buffers.append(buffer)
-        # With pymunk's body order ours in every space (it is, in pymunk 7.4), the poses of
-        # all the episodes are written in three numpy operations.
-        self._same_rows = all(rows == slice(0, self.n_bodies) for rows in self._pose_rows)
-        self._pose_fields = pose_fields
-        self._col_angle = layout[fields.ANGLE][0]
-        self._col_x = layout[fields.POSITION][0]
 
     def sync(self, episodes, x, y, heading):
-        """Copy the poses (x, y, heading: (B, vehicles + 1) arrays) of `episodes` into their
-        spaces, then step each."""
+        """Copy the poses (x, y, heading: (B, vehicles + 1) arrays) into the spaces of
+        `episodes`, then step each."""
         if len(episodes) == 0:
             return
-        if self._same_rows:   # the vehicles are the first rows (the rails' static body follows)
-            n = self.n_bodies
-            self._pose[:, :n, self._col_x] = x
-            self._pose[:, :n, self._col_x + 1] = y
-            self._pose[:, :n, self._col_angle] = heading
+        n = self.n_bodies
+        self._pose[:, :n, self._col_x] = x
+        self._pose[:, :n, self._col_x + 1] = y
+        self._pose[:, :n, self._col_angle] = heading
         for b in episodes:
-            if not self._same_rows:
-                rows = self._pose_rows[b]
-                self._pose[b, rows, self._col_x] = x[b]
-                self._pose[b, rows, self._col_x + 1] = y[b]
-                self._pose[b, rows, self._col_angle] = heading[b]
             pymunk.batch.set_space_bodies(self.spaces[b], self._pose_fields, self._pose_buffers[b])
             self.spaces[b].step(self.dt)
 
@@ -1239,11 +1207,7 @@ class Highway:
 
     def step(self, action):
         """Advance one decision step. Returns ``(obs, reward, terminated, truncated, info)``."""
-        if self.batch.done[0]:
-            raise RuntimeError("call reset() before step(), and again after an episode ends "
-                               "(terminated or truncated)")
-        obs, reward, terminated, truncated, info = self.batch.step(
-            np.array([_checked_action(action)]))
+        obs, reward, terminated, truncated, info = self.batch.step([action])
         return (obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]),
                 self.batch.info_of(0, info))
 
