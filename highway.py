@@ -1043,9 +1043,9 @@ class HighwayBatch:
         pass
 
     def __reduce__(self):
-        # Pickling keeps the configuration, not the episodes: the copy must be reset first.
-        # (pymunk spaces are not copied bit-exactly; rebuilding keeps runs deterministic.)
-        return (_make_batch, (self.size, self.render_mode, self.config))
+        # Pickling keeps the configuration, not the episodes: the copy must be reset first
+        # (pymunk spaces are not copied bit-exactly; rebuilding keeps runs deterministic).
+        return functools.partial(HighwayBatch, self.size, self.render_mode, **self.config), ()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1227,17 +1227,8 @@ class Highway:
     def _ego_lane(self):
         return int(self.batch._ego_lanes()[0])
 
-    def __reduce__(self):
-        # Pickling keeps the configuration, not the episode: the copy must be reset first.
-        return (_make_highway, (self.render_mode, self.config))
-
-
-def _make_batch(size, render_mode, config):
-    return HighwayBatch(size, render_mode=render_mode, **config)
-
-
-def _make_highway(render_mode, config):
-    return Highway(render_mode=render_mode, **config)
+    def __reduce__(self):   # as HighwayBatch's: the configuration, not the episode
+        return functools.partial(Highway, self.render_mode, **self.config), ()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1248,16 +1239,10 @@ GYMNASIUM_ID = "ailrs/Highway-v0"
 
 
 def register_gymnasium():
-    """Register ``ailrs/Highway-v0`` in gymnasium's registry (a no-op if it is there), so that
-    ``gymnasium.make("ailrs/Highway-v0", n_rays=16, ...)`` makes a `gymnasium_env` and
-    ``gymnasium.make_vec("ailrs/Highway-v0", num_envs=B)`` a `gymnasium_vector_env`.
-
-    Importing this module calls it when gymnasium is already imported (below), so
-    ``gymnasium.make("highway:ailrs/Highway-v0")`` and ``import gymnasium; import highway``
-    need no call; gymnasium 0.26 to 0.29 call it on ``import gymnasium`` (setup.cfg's plugin
-    entry point). Imported the other way round (``import highway; import gymnasium``, as
-    ``import ailrs`` does), call it once yourself. The vector entry point needs gymnasium's
-    AutoresetMode (1.1 and later)."""
+    """Register ``ailrs/Highway-v0`` in gymnasium's registry (once): ``gymnasium.make`` makes a
+    `gymnasium_env`, ``gymnasium.make_vec`` a `gymnasium_vector_env` (gymnasium 1.1 and later).
+    Importing this module after gymnasium calls it, and gymnasium 0.26 to 0.29 call it on import
+    (setup.cfg's plugin entry point); ``import highway; import gymnasium`` needs this call."""
     import gymnasium.vector
     from gymnasium.envs.registration import register, registry   # loaded while plugins load
     if GYMNASIUM_ID not in registry:
@@ -1266,27 +1251,23 @@ def register_gymnasium():
         register(GYMNASIUM_ID, entry_point="highway:gymnasium_env", vector_entry_point=vector)
 
 
-# The one thing this module does at import, as env packages do (highway-env, ale-py): where
-# gymnasium is imported already, the highway's ids go into its registry. Only then: the main
-# job, which never imports gymnasium, does not pay for it.
+# The one thing this module does at import, as env packages do (highway-env, ale-py); only
+# where gymnasium is imported already, so that the main job never pays for it.
 if "gymnasium" in sys.modules:
     register_gymnasium()
 
 
 def gymnasium_env(render_mode=None, **config):
-    """`Highway` as a ``gymnasium.Env`` (the entry point of ``ailrs/Highway-v0``): gymnasium's
-    spaces, ``np_random`` the episode's generator, ``batch_of`` as the highway's (`ailrs.train`
-    finds it on ``env.unwrapped``). Every keyword of ``DEFAULTS`` can be given."""
+    """`Highway` as a ``gymnasium.Env`` (``ailrs/Highway-v0``'s entry point): gymnasium's spaces,
+    ``np_random`` the episode's generator, the highway's ``batch_of``; DEFAULTS' keywords."""
     return _gymnasium_classes()[0](render_mode=render_mode, **config)
 
 
 def gymnasium_vector_env(num_envs, render_mode=None, **config):
     """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` highways stepped as one `HighwayBatch`
-    (the vector entry point of ``ailrs/Highway-v0``), with gymnasium's NEXT_STEP autoreset: the
-    step after an episode ends resets it (continuing its generator, as ``env.reset()`` does),
-    returning its first observation, reward 0, both flags False and the reset's info, and
-    ignoring its action. Step for step the same as ``gymnasium.vector.SyncVectorEnv`` of
-    `gymnasium_env`'s, at the batch's speed. ``reset(seed=s)`` seeds episode b with s + b."""
+    (``ailrs/Highway-v0``'s vector entry point) with NEXT_STEP autoreset: the step after an
+    episode ends resets it (continuing its generator), ignoring its action; step for step
+    ``SyncVectorEnv`` of `gymnasium_env`'s. ``reset(seed=s)`` seeds episode b with s + b."""
     number_in(int, 1, MAX_BATCH).check("num_envs", num_envs)
     vector_class = _gymnasium_classes()[1]
     if vector_class is None:
@@ -1294,10 +1275,6 @@ def gymnasium_vector_env(num_envs, render_mode=None, **config):
         raise RuntimeError(f"the highway's vector env needs gymnasium 1.1 or later (its "
                            f"AutoresetMode); this is gymnasium {gymnasium.__version__}")
     return vector_class(num_envs, render_mode=render_mode, **config)
-
-
-def _make_gymnasium_env(render_mode, config):
-    return gymnasium_env(render_mode, **config)
 
 
 @functools.cache
@@ -1337,7 +1314,7 @@ def _gymnasium_classes():
             return self.highway.batch_of(size)
 
         def __reduce__(self):   # as Highway's: the configuration, not the episode
-            return (_make_gymnasium_env, (self.render_mode, self.config))
+            return functools.partial(gymnasium_env, self.render_mode, **self.config), ()
 
     if not hasattr(gymnasium.vector, "AutoresetMode"):   # before gymnasium 1.1
         return HighwayEnv, None
