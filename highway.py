@@ -1,60 +1,46 @@
 """A multi-lane highway for lane-change decision making, on pymunk.
 
 The paper's agent is a *supervisor*: a few times a second it picks which driver-assistance
-(ADAS) function the car runs, and those functions drive the car between decisions. This module
-is that world, self-contained: a straight highway with guard rails, traffic driven by IDM and
-MOBIL, a LIDAR, and gymnasium's ``reset`` / ``step`` API (without importing gymnasium).
+(ADAS) function the car runs, and those drive the car between decisions. This is that world: a
+straight highway with guard rails, IDM and MOBIL traffic, a LIDAR, and gymnasium's ``reset`` /
+``step`` API (without importing gymnasium). x (m) runs along the road, y (m) across it from the
+right-hand rail; lane 0 is the rightmost, lane k's centre at y = (k + ½)·lane_width; "left" is
+towards higher lanes.
 
-Coordinates: x (metres) runs along the road, y (metres) across it, y = 0 at the right-hand
-guard rail. Lanes are numbered from the right: lane 0 is the rightmost (slow) lane, lane
-``lanes - 1`` the leftmost, and lane k's centre is at y = (k + ½)·lane_width. "Left" means
-towards higher lane numbers.
-
-Actions (one a decision step, ``decision_hz`` times a second)::
+Actions, one a decision step (``decision_hz`` a second)::
 
     KEEP        0  keep the lane and the cruise set-speed
-    ACCELERATE  1  raise the cruise set-speed by speed_step_kmh (capped at speed_max_kmh)
-    DECELERATE  2  lower the cruise set-speed by speed_step_kmh (floored at speed_min_kmh)
+    ACCELERATE  1  raise the set-speed by speed_step_kmh (capped at speed_max_kmh)
+    DECELERATE  2  lower the set-speed by speed_step_kmh (floored at speed_min_kmh)
     LEFT        3  change one lane to the left
     RIGHT       4  change one lane to the right
 
-Between decisions, ``physics_hz / decision_hz`` physics substeps run the ADAS functions:
+Between decisions ``physics_hz / decision_hz`` substeps run the ADAS functions: adaptive cruise
+control (IDM towards the set-speed behind the nearest vehicle ahead in any lane the ego
+occupies, so keeping the lane never rear-ends anyone), and a lane change, a smooth manoeuvre of
+``lane_change_seconds``: KEEP / ACCELERATE / DECELERATE and the same direction let it run on,
+the opposite direction steers back. A change towards a road edge is a *violation*: counted, no
+more. A lane change is *counted* (``info["lane_changes"]``) when the lane that holds the ego's
+centre differs from the last step's, as in the paper's simulator; its reward is paid per LEFT /
+RIGHT *decision*. So a change aborted before the centre crossed costs reward but counts nothing,
+and one aborted after it counts twice.
 
-* Longitudinal: adaptive cruise control, i.e. IDM towards the set-speed behind the nearest
-  vehicle ahead in any lane the ego occupies, so keeping the lane never rear-ends anyone.
-* Lateral: a lane change is a smooth manoeuvre of ``lane_change_seconds`` (several decision
-  steps). While it runs, KEEP / ACCELERATE / DECELERATE let it continue, the same direction
-  continues it, and the opposite direction aborts it and steers back to where it came from.
-  A lane change towards a road edge is a *violation*: it is counted and does nothing else.
-
-A lane change is *counted* (``info["lane_changes"]``) when the lane that holds the ego's centre
-differs from the previous decision step's, as in the paper's simulator; the lane-change reward
-is paid per LEFT / RIGHT *decision*, holding one during a change too. So a change aborted
-before the ego's centre crossed into the new lane costs reward but counts nothing, and one
-aborted after it counts twice (there and back).
-
-Observation: float32 vector of ``n_rays + 6`` values, each in [0, 1]::
+Observation: float32, ``n_rays + 6`` values in [0, 1] (`observation_extras`; the LIDAR: lidar.py)::
 
     [0, n_rays)   LIDAR ranges / lidar_range, ray k at heading + 2πk / n_rays
                   (k = 0 ahead, n_rays/4 left, n_rays/2 behind, 3·n_rays/4 right)
-    n_rays + 0    left warning:  1 if changing left now is unsafe (no lane to the left, or a
-                  vehicle in the left lane within 8 m + 2 s of closing speed of the ego's
-                  centre), else 0
+    n_rays + 0    left warning: 1 if changing left now is unsafe (no lane there, or a vehicle in
+                  it within 8 m + 2 s of closing speed of the ego's centre), else 0
     n_rays + 1    right warning: the same on the right
-    n_rays + 2    front warning: 1 if the gap to the vehicle ahead in the ego's lane is below
-                  5 m + 1.5 s of the ego's speed, else 0
-    n_rays + 3    forward distance: bumper gap to the vehicle ahead in the ego's lane
-                  / lidar_range, 1 if none within range
+    n_rays + 2    front warning: 1 if the gap ahead in the ego's lane is below 5 m + 1.5 s
+    n_rays + 3    forward distance: that bumper gap / lidar_range, 1 if none within range
     n_rays + 4    forward vehicle speed / speed_max_kmh, capped at 1; 1 if none within range
     n_rays + 5    own speed / speed_max_kmh, capped at 1
 
-The lanes are those that hold the ego's centre. The extras (`observation_extras`) come from
-the simulator's state, as the paper's simulator provides them; the rest is LIDAR (lidar.py).
-
 Reward (for evaluation only; imitation never sees it), per decision step (`paper_reward`)::
 
-    longitudinal  (v − v_min) / (v_max − v_min), clipped to [0, 1], v the ego's speed at the
-                  step's end and v_min, v_max the set-speed band (speed_min_kmh, speed_max_kmh)
+    longitudinal  (v − v_min) / (v_max − v_min) clipped to [0, 1], v the ego's speed at the
+                  step's end, [v_min, v_max] the set-speed band
     lane change   −0.5 per LEFT / RIGHT decision that is not a violation
     overtake      +0.5 per vehicle the ego passed during the step
     violation     −0.1 per lane change towards a road edge
@@ -65,32 +51,20 @@ Reward (for evaluation only; imitation never sees it), per decision step (`paper
 ``violations``, ``collision`` (bool), ``distance`` (m), ``speed`` and ``set_speed`` (km/h),
 ``lane``, ``time``.
 
-Traffic keeps a constant density around the ego: a vehicle more than ``traffic_behind`` metres
-behind it is moved ahead to the far end of the window, one more than ``traffic_ahead`` ahead is
-moved behind (up to RESPAWN_SPREAD = 40 m inside the window's other end), each only into a lane
-with RESPAWN_GAP = 25 m free around it (else it is tried again the next step). Both landing
-zones lie beyond the LIDAR's range (the config is checked for it): nobody pops up in view, and
-slowing down does not empty the road.
+Traffic keeps a constant density: a vehicle more than ``traffic_behind`` m behind the ego moves
+to the far end of the window, one more than ``traffic_ahead`` ahead behind it (up to
+RESPAWN_SPREAD inside the window's end, into a lane with RESPAWN_GAP free, else it waits a
+step); both lie beyond the LIDAR's range, so nobody pops up in view. `HighwayBatch` steps B
+episodes in lockstep (a leading episode axis, a pymunk space each); `Highway` is a batch of one,
+and episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)``.
 
-Many episodes at once: `HighwayBatch` steps B independent episodes in lockstep (the numpy state
-with a leading episode axis, each episode in its own pymunk space); `Highway` is a batch of one.
-Episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)`` stepped
-with the same actions; the trainer's rollouts run so (``env.batch_of(B)``, `run_episodes`).
-
-Top to bottom: the configuration (DEFAULTS, CONFIG_RANGES: what each setting may be, with the
-MAX_* bound of every size; check_config), the traffic at reset, the spaces, the traffic models
-(IDM; MOBIL after Kesting, Treiber & Helbing 2007: its incentive at politeness 0 and its safety
-criterion), the reward, the observation's extras, the world (HighwayBatch, render_ansi,
-PymunkWorld, Highway), gymnasium, the command line. A decision step (`HighwayBatch.step`) runs
-five phases, each a method followed by its helpers: 1. the supervisor's decision, 2. the other
-drivers (recycling, leaders, MOBIL once a second), 3. the physics substeps (IDM, the lane-change
-manoeuvre, pymunk's collisions), 4. the outcome (counters, reward, termination), 5. the
-observation and the info.
-
-Importing this module does one thing: where gymnasium is already imported, it registers
-``ailrs/Highway-v0`` in gymnasium's registry (`register_gymnasium`). It never imports gymnasium.
-
-Run ``python highway.py`` to watch a short drive in the terminal.
+Top to bottom: the configuration (DEFAULTS, CONFIG_RANGES with the MAX_* bound of every size,
+check_config), the traffic at reset, the spaces, the traffic models (IDM; MOBIL after Kesting,
+Treiber & Helbing 2007), the reward, the observation's extras, the world (HighwayBatch, whose
+`step` runs five phases: the supervisor's decision, the other drivers, the physics substeps,
+the outcome, the observation), gymnasium, the command line. Importing this module registers
+``ailrs/Highway-v0`` where gymnasium is already imported; it never imports gymnasium.
+``python highway.py`` shows a short drive in the terminal.
 """
 
 import argparse
@@ -422,12 +396,9 @@ _IDM_DV_SCALE = 1.0 / (2.0 * math.sqrt(IDM_ACC_MAX * IDM_COMFORT_BRAKE))   # 1 /
 
 
 def idm_acceleration(v, v0, gap, v_lead):
-    """IDM acceleration (m/s²), vectorised: a_max [1 − (v/v₀)^δ − (s*/s)²].
-
-    s* = s₀ + max(0, v T + v Δv / (2√(a_max b))) with Δv = v − v_lead. ``gap`` is the bumper
-    gap s to the leader (``inf`` with no leader, which drops the interaction term). The
-    result is clipped to [−MAX_BRAKE, a_max].
-    """
+    """IDM acceleration (m/s²), vectorised: a_max [1 − (v/v₀)^δ − (s*/s)²] clipped to
+    [−MAX_BRAKE, a_max], s* = s₀ + max(0, v T + v Δv / (2√(a_max b))), Δv = v − v_lead, ``gap``
+    the bumper gap s to the leader (``inf`` with none, which drops the interaction term)."""
     free = (v / np.maximum(v0, 0.1)) ** IDM_DELTA
     s_star = IDM_MIN_GAP + np.maximum(0.0, v * (IDM_TIME_GAP + (v - v_lead) * _IDM_DV_SCALE))
     interaction = (s_star / np.maximum(gap, 0.1)) ** 2  # 0 when gap is inf
@@ -436,29 +407,25 @@ def idm_acceleration(v, v0, gap, v_lead):
 
 
 def mobil_incentive(acc_new, acc_now):
-    """MOBIL's incentive (Kesting, Treiber & Helbing 2007) at politeness p = 0: the changing
-    vehicle's own gain in acceleration, ã_c − a_c, with ã_c its IDM acceleration behind its new
-    leader in the target lane and a_c behind its leader now. The *incentive criterion* holds
-    where this exceeds the threshold Δa_th = MOBIL_GAIN. (At p = 0 the followers' term
-    p (ã_n − a_n + ã_o − a_o) drops out.)"""
+    """MOBIL's incentive at politeness p = 0 (the followers' term drops out): the changing
+    vehicle's own gain ã_c − a_c, its IDM acceleration behind its new leader less that behind
+    its leader now. The *incentive criterion*: it exceeds Δa_th = MOBIL_GAIN."""
     return acc_new - acc_now
 
 
 def mobil_safety_criterion(acc_new, acc_follower_new, has_follower):
-    """MOBIL's *safety criterion* (Kesting, Treiber & Helbing 2007): after the change the new
-    follower n would brake no harder than b_safe = MOBIL_SAFE_BRAKE, ã_n ≥ −b_safe (it holds
-    where there is no new follower). Here the changing vehicle c must not either, ã_c ≥ −b_safe:
-    not in MOBIL, it also rules out moving in beside or just behind another vehicle."""
+    """MOBIL's *safety criterion*: the new follower (if any) would brake no harder than b_safe
+    = MOBIL_SAFE_BRAKE, ã_n ≥ −b_safe; beyond MOBIL, neither would the changing vehicle, ã_c ≥
+    −b_safe, which rules out moving in beside or just behind another vehicle."""
     b_safe = MOBIL_SAFE_BRAKE
     return (acc_new >= -b_safe) & (~has_follower | (acc_follower_new >= -b_safe))
 
 
 def mobil_gain(x, v, v0, lane, occupancy, idle, lanes, direction, acc_now):
-    """(B, n): what each vehicle gains by moving one lane in `direction` (-1 right, +1 left)
-    now: MOBIL's incentive where its safety criterion holds, -inf where the move is not allowed
-    (no lane there, the vehicle not `idle`) or not safe. Per vehicle (B, n): its position x,
-    speed v, desired speed v0, lane, occupancy (bit k set: it occupies lane k) and acc_now, its
-    IDM acceleration in its own lane. The caller compares the gain with MOBIL_GAIN."""
+    """(B, n): each vehicle's gain from moving one lane in `direction` (-1 right, +1 left) now:
+    MOBIL's incentive where its safety criterion holds, -inf where the move is not allowed (no
+    lane there, not `idle`) or not safe. Per vehicle (B, n): x, v, v0, lane, occupancy (bit k:
+    it occupies lane k) and acc_now, its IDM acceleration in its lane."""
     target = lane + direction
     allowed = idle & (target >= 0) & (target < lanes)
     # in_target[b, i, j]: vehicle j occupies the lane vehicle i would move to.
@@ -466,12 +433,10 @@ def mobil_gain(x, v, v0, lane, occupancy, idle, lanes, direction, acc_now):
     dx = x[:, None, :] - x[:, :, None]   # dx[b, i, j] = x_j − x_i
     ahead = np.where(in_target & (dx > 0.0), dx, np.inf)
     behind = np.where(in_target & (dx <= 0.0), -dx, np.inf)
-    lead = np.argmin(ahead, axis=2)          # the new leader in the target lane ...
-    follower = np.argmin(behind, axis=2)     # ... and the new follower (where there is
-    # none, argmin picks vehicle 0 at an infinite gap, which drops IDM's interaction term)
+    # The new leader and follower there (none: vehicle 0 at an infinite gap, no interaction),
+    # and IDM's accelerations behind the new leader (ã_c) and of the new follower (ã_n).
+    lead, follower = np.argmin(ahead, axis=2), np.argmin(behind, axis=2)
     b, i = np.arange(len(x))[:, None], np.arange(x.shape[1])
-    # IDM's acceleration in the target lane, behind the new leader (ã_c); and the new
-    # follower's, behind the vehicle that moved in front of it (ã_n).
     acc_new = idm_acceleration(v, v0, ahead[b, i, lead] - CAR_LENGTH, v[b, lead])
     behind_gap = behind[b, i, follower]
     acc_follower = idm_acceleration(v[b, follower], v0[b, follower], behind_gap - CAR_LENGTH, v)
@@ -485,13 +450,12 @@ def smoothstep(p):
 
 
 # ----------------------------------------------------------------------------------------------
-# The paper's reward (see the module docstring)
+# The paper's reward and the observation's extras (see the module docstring)
 # ----------------------------------------------------------------------------------------------
 def paper_reward(v, v_min, v_max, active, change_decided, violation, passed, collided):
-    """One decision step's reward and its terms (a dict of REWARD_TERMS), each (B,) and 0 in the
-    episodes not `active`, from the egos' speeds v at the step's end, the set-speed band
-    [v_min, v_max], and per episode: a LEFT / RIGHT decision that changes lanes
-    (`change_decided`) or is a `violation`, the number of vehicles `passed`, `collided`."""
+    """One decision step's reward and its terms (REWARD_TERMS), each (B,), 0 where not `active`,
+    from the egos' speeds v, the set-speed band [v_min, v_max], and per episode a LEFT / RIGHT
+    decision that changes lanes or is a `violation`, the vehicles `passed`, `collided`."""
     longitudinal = np.clip((v - v_min) / (v_max - v_min), 0.0, 1.0)
     terms = {"reward_longitudinal": np.where(active, longitudinal, 0.0),
              "reward_lane_change": np.where(change_decided, -0.5, 0.0),
@@ -504,9 +468,6 @@ def paper_reward(v, v_min, v_max, active, change_decided, violation, passed, col
     return reward, terms
 
 
-# ----------------------------------------------------------------------------------------------
-# The observation's extras (see the module docstring; the LIDAR is lidar.py's)
-# ----------------------------------------------------------------------------------------------
 def observation_extras(x, v, occupancy, lane, lanes, lidar_range, v_max):
     """The six extras of the observation, (E, 6), in E episodes with `lanes` lanes, from each
     vehicle's (ego first) position x, speed v and `occupancy` (bit k set: it occupies lane k),
@@ -522,9 +483,8 @@ def observation_extras(x, v, occupancy, lane, lanes, lidar_range, v_max):
     else:
         gap, v_ahead = np.full(len(x), np.inf), np.zeros(len(x))
     seen = gap < lidar_range
-    # Side warnings: no lane there, or a vehicle in that lane inside the zone a lane
-    # change of about two seconds needs: a car length plus 3 m either side of the ego,
-    # stretched by 2 s of any closing speed (a faster car behind, a slower car ahead).
+    # Side warnings: no lane there, or a vehicle in it within the zone a change of about 2 s
+    # needs: a car length + 3 m either side, stretched by 2 s of any closing speed.
     dv = v[:, 1:] - v[:, :1]
     near = ((dx > -(CAR_LENGTH + 3.0 + 2.0 * np.maximum(dv, 0.0)))
             & (dx < CAR_LENGTH + 3.0 + 2.0 * np.maximum(-dv, 0.0)))
@@ -538,9 +498,8 @@ def observation_extras(x, v, occupancy, lane, lanes, lidar_range, v_max):
         np.minimum(v[:, 0] / v_max, 1.0)], axis=1)                       # own speed
 
 
-# The pymunk this file runs on. The pose sync uses pymunk.batch, which pymunk 7.0 added and marks
-# experimental (it may change in any minor release); get_body_layout came in 7.4. setup.cfg
-# installs a version from this range, the one the tests ran on.
+# The pymunk this file runs on: the pose sync uses pymunk.batch (7.0, experimental: it may change
+# in any minor release) and get_body_layout (7.4). setup.cfg installs this range.
 PYMUNK_VERSIONS = ">=7.4,<7.5"
 PYMUNK_CALLS = ("batch.get_body_layout", "batch.get_space_bodies", "batch.set_space_bodies",
                 "batch.Buffer", "batch.BodyFields", "Space.on_collision")
@@ -566,16 +525,12 @@ def pymunk_problem():
 # The environment: B episodes stepped together (`HighwayBatch`), and one (`Highway`)
 # ----------------------------------------------------------------------------------------------
 class HighwayBatch:
-    """``size`` (1 to MAX_BATCH) independent episodes of the highway, stepped in lockstep.
-
-    The numpy state has a leading episode axis (``x[b, i]``: vehicle i, 0 the ego, of episode
-    b), and each update is one numpy operation over all the episodes. Each episode has its own
-    pymunk space and random generator, so it is exactly a `Highway` reset with the same seed:
-    this is the only implementation of the dynamics, and `Highway` is a batch of one. An
-    episode that ends stays ended, its rows frozen, until it is reset (`done` (B,) says which);
-    `step` ignores its action. Every keyword of ``DEFAULTS`` can be given; ``render_mode`` is
-    None or ``"ansi"``.
-    """
+    """``size`` (1 to MAX_BATCH) independent episodes of the highway, stepped in lockstep: the
+    only implementation of the dynamics (`Highway` is a batch of one). The numpy state has a
+    leading episode axis (``x[b, i]``: vehicle i, 0 the ego, of episode b); each episode has its
+    own pymunk space and generator. An episode that ends stays ended, its rows frozen, until it
+    is reset (`done`). Every keyword of ``DEFAULTS`` can be given; ``render_mode``: None or
+    ``"ansi"``."""
 
     metadata = {"render_modes": ["ansi"]}
 
