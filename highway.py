@@ -544,11 +544,9 @@ class HighwayBatch:
         self.render_mode = render_mode
         self.config = c = dict(DEFAULTS, **config)
         self.size = check_config(c, size)   # every size, before anything is built
-        self.lanes = int(c["lanes"])
-        self.n_vehicles = int(c["vehicles"])
+        self.lanes, self.n_vehicles = int(c["lanes"]), int(c["vehicles"])
         self.substeps = int(c["physics_hz"]) // int(c["decision_hz"])
-        self.dt = 1.0 / int(c["physics_hz"])
-        self.lane_width = float(c["lane_width"])
+        self.dt, self.lane_width = 1.0 / int(c["physics_hz"]), float(c["lane_width"])
         self.v_min, self.v_max = c["speed_min_kmh"] * KMH, c["speed_max_kmh"] * KMH
         self.lidar = Lidar(int(c["n_rays"]), float(c["lidar_range"]))
         self.max_steps = int(round(c["episode_seconds"] * int(c["decision_hz"])))
@@ -574,13 +572,10 @@ class HighwayBatch:
         self._has_lead = np.zeros((B, n), dtype=bool)
         self.steps = np.zeros(B, dtype=np.int64)           # decision steps since the reset
         self.time = np.zeros(B)                            # s since the reset
-        self.start_x = np.zeros(B)
         self.counted_lane = np.zeros(B, dtype=np.int64)    # the ego's lane as last counted
-        self.counters = {"lane_changes": np.zeros(B, dtype=np.int64),
-                         "lane_change_decisions": np.zeros(B, dtype=np.int64),
-                         "overtakes": np.zeros(B, dtype=np.int64),
-                         "violations": np.zeros(B, dtype=np.int64),
-                         "collision": np.zeros(B, dtype=bool)}
+        self.counters = {key: np.zeros(B, dtype=np.int64) for key in (
+            "lane_changes", "lane_change_decisions", "overtakes", "violations")}
+        self.counters["collision"] = np.zeros(B, dtype=bool)
         self.done = np.ones(B, dtype=bool)                 # needs a reset
         self._ever_reset = np.zeros(B, dtype=bool)
         self._obs = np.zeros((B,) + self.observation_space.shape, dtype=np.float32)
@@ -592,9 +587,8 @@ class HighwayBatch:
 
     @property
     def set_speed(self):
-        """(B,) the egos' cruise set-speeds in m/s, which ACCELERATE and DECELERATE change: the
-        ego's column of `v0`, where the other vehicles have their own desired speeds (IDM
-        drives every vehicle towards its v0). A view: writing to it writes to `v0`."""
+        """(B,) the egos' cruise set-speeds (m/s), which ACCELERATE and DECELERATE change: the
+        egos' column of `v0` (IDM's desired speeds), a view."""
         return self.v0[:, 0]
 
     # ------------------------------------------------------------------ reset
@@ -613,20 +607,12 @@ class HighwayBatch:
         return self._obs.copy(), self._info(everyone, self._zero_terms())
 
     def reset_episode(self, b, *, seed=None, options=None, observe=True):
-        """Start episode b alone. Returns its ``(observation, info)`` when ``observe``.
-
-        ``seed`` re-seeds the episode's generator (``np_random[b]``); None continues it (the
-        first reset without a seed draws one from the OS, as gymnasium does). ``options`` may
-        hold:
-
-        * ``ego_lane``: the ego's starting lane (default: drawn at random);
-        * ``ego_speed_kmh``: its starting speed and set-speed (default ``start_speed_kmh``);
-        * ``traffic``: a hand-built scene instead of random traffic, a list of exactly
-          ``vehicles`` entries ``(lane, x, speed_kmh)``: x in metres relative to the ego,
-          each vehicle starting at its desired speed. Used by tests and exercises.
-        """
-        # Everything is checked before the episode changes: its generator is replaced, and the
-        # state written, only once the traffic has been drawn.
+        """Start episode b alone; its ``(observation, info)`` if ``observe``. ``seed`` re-seeds
+        its generator (None continues it; the first draws one from the OS, as gymnasium does).
+        ``options``: ``ego_lane`` (default: random), ``ego_speed_kmh`` (its speed and set-speed;
+        default ``start_speed_kmh``), ``traffic``: a hand-built scene of exactly ``vehicles``
+        ``(lane, x, speed_kmh)``, x in m from the ego, each at its desired speed (for tests and
+        exercises). All is checked before the episode changes."""
         if seed is not None:
             seed = number_in(int, 0).check("seed", seed)    # or None
         rng = self.np_random[b] if seed is None else np.random.default_rng(seed)
@@ -650,13 +636,10 @@ class HighwayBatch:
         x, lane_from, v0 = reset_traffic(c, rng, ego_lane, ego_speed, options.get("traffic"))
         self.np_random[b] = rng
         self.x[b], self.lane_from[b], self.v0[b] = x, lane_from, v0
-        self.lane_to[b] = lane_from
-        self.lane_change_progress[b] = 1.0
-        self.v[b] = v0
-        self.heading[b] = 0.0
+        self.lane_to[b], self.v[b], self.lane_change_progress[b], self.heading[b] = \
+            lane_from, v0, 1.0, 0.0
         self.y[b] = self._lateral_position(b)
-
-        self.steps[b], self.time[b], self.start_x[b] = 0, 0.0, 0.0
+        self.steps[b], self.time[b] = 0, 0.0
         for counter in self.counters.values():
             counter[b] = 0
         self.counted_lane[b] = ego_lane
@@ -672,17 +655,12 @@ class HighwayBatch:
 
     # ------------------------------------------------------------------ whole episodes
     def run_episodes(self, act, seeds, max_steps=None):
-        """Episode b from ``seeds[b]`` for every b, stepped in lockstep until each has ended or
-        taken ``max_steps`` steps: the one batched episode loop (training's rollouts, DAgger and
-        evaluation run through it; the expert's recordings go one episode at a time, as
-        `expert.record` reports each episode as it ends).
-
-        ``act(observations (B, n_obs) float32, running (B,) bool) -> actions (B,)`` decides
-        each step; the actions of episodes not running are ignored. Returns ``(observations
-        (B, T, n_obs), actions (B, T), rewards (B, T), infos, lengths (B,))``: episode b is its
-        first ``lengths[b]`` steps, and ``infos[t]`` is step t's info (`info_of` gives one
-        episode's entries).
-        """
+        """Episode b from ``seeds[b]`` for every b, in lockstep until each has ended or taken
+        ``max_steps`` steps: the one batched episode loop (training, DAgger, evaluation).
+        ``act(observations (B, n_obs), running (B,)) -> actions (B,)`` decides each step (the
+        actions of episodes not running are ignored). Returns ``(observations (B, T, n_obs),
+        actions (B, T), rewards (B, T), infos, lengths (B,))``: episode b is its first
+        ``lengths[b]`` steps, ``infos[t]`` step t's info (`info_of`: one episode's)."""
         obs, _ = self.reset(seeds)
         running = ~self.done
         observations, actions, rewards, infos = [], [], [], []
@@ -945,7 +923,7 @@ class HighwayBatch:
         reward, terms = paper_reward(self.v[:, 0], self.v_min, self.v_max, active,
                                      change_decided, violation, passed, collided)
         terminated = collided
-        distance = self.x[:, 0] - self.start_x
+        distance = self.x[:, 0]   # from x = 0 at the reset
         limit = self.steps >= self.max_steps
         if c["episode_distance"] is not None:
             limit = limit | (distance >= c["episode_distance"])
@@ -979,7 +957,7 @@ class HighwayBatch:
         info.update({key: value[episodes].copy() for key, value in self.counters.items()})
         info.update(speed=self.v[episodes, 0] / KMH, set_speed=self.set_speed[episodes] / KMH,
                     lane=self._ego_lanes(episodes),
-                    distance=self.x[episodes, 0] - self.start_x[episodes],
+                    distance=self.x[episodes, 0],
                     time=self.time[episodes].copy())
         return info
 
