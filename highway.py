@@ -119,9 +119,7 @@ CONTACT_RADIUS = 2.0 * math.hypot(CAR_LENGTH / 2, CAR_WIDTH / 2) + 1.0
 # pymunk shape-filter categories.
 CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100
 
-# ----------------------------------------------------------------------------------------------
-# The configuration: every setting's default, what it may be, and the checks
-# ----------------------------------------------------------------------------------------------
+# ---------- The configuration: every setting's default, what it may be, and the checks
 def number_in(kind, low, high=None, *, above=False):
     """The one range rule of every setting and size: a finite `kind` (int or float) from `low`
     (excluded if `above`) to `high` (None: no bound). The result is an argparse type; its
@@ -319,9 +317,7 @@ def place_scene(c, traffic, x, lane_from, v0):
                              f"lane {lane}")
 
 
-# ----------------------------------------------------------------------------------------------
-# Tiny stand-ins for gymnasium.spaces.Discrete and Box.
-# ----------------------------------------------------------------------------------------------
+# ---------- Tiny stand-ins for gymnasium.spaces.Discrete and Box.
 class Discrete:
     """The integers {0, ..., n − 1}, like ``gymnasium.spaces.Discrete``."""
 
@@ -388,10 +384,7 @@ def _checked_actions(actions, active):
     return array.astype(np.int64)
 
 
-# ----------------------------------------------------------------------------------------------
-# The traffic models, plain functions of numpy arrays: IDM (car following), MOBIL (lane
-# changes) and the lane change's lateral profile
-# ----------------------------------------------------------------------------------------------
+# ---------- The traffic models, functions of numpy arrays: IDM, MOBIL, the lane change's profile
 _IDM_DV_SCALE = 1.0 / (2.0 * math.sqrt(IDM_ACC_MAX * IDM_COMFORT_BRAKE))   # 1 / (2√(a_max b))
 
 
@@ -449,9 +442,7 @@ def smoothstep(p):
     return p * p * (3.0 - 2.0 * p)
 
 
-# ----------------------------------------------------------------------------------------------
-# The paper's reward and the observation's extras (see the module docstring)
-# ----------------------------------------------------------------------------------------------
+# ---------- The paper's reward and the observation's extras (see the module docstring)
 def paper_reward(v, v_min, v_max, active, change_decided, violation, passed, collided):
     """One decision step's reward and its terms (REWARD_TERMS), each (B,), 0 where not `active`,
     from the egos' speeds v, the set-speed band [v_min, v_max], and per episode a LEFT / RIGHT
@@ -521,9 +512,7 @@ def pymunk_problem():
             f"runs on pymunk{PYMUNK_VERSIONS} (pip install 'pymunk{PYMUNK_VERSIONS}')")
 
 
-# ----------------------------------------------------------------------------------------------
-# The environment: B episodes stepped together (`HighwayBatch`), and one (`Highway`)
-# ----------------------------------------------------------------------------------------------
+# ---------- The environment: B episodes stepped together (`HighwayBatch`), and one (`Highway`)
 class HighwayBatch:
     """``size`` (1 to MAX_BATCH) independent episodes of the highway, stepped in lockstep: the
     only implementation of the dynamics (`Highway` is a batch of one). The numpy state has a
@@ -981,9 +970,7 @@ class HighwayBatch:
         return functools.partial(HighwayBatch, self.size, self.render_mode, **self.config), ()
 
 
-# ----------------------------------------------------------------------------------------------
-# Rendering: a batch's episode as text (``render_mode="ansi"``)
-# ----------------------------------------------------------------------------------------------
+# ---------- Rendering: a batch's episode as text (``render_mode="ansi"``)
 def render_ansi(batch, b):
     """A top-down text picture of episode b of `batch`: lanes as rows (leftmost on top), 2 m a
     character.
@@ -1116,7 +1103,8 @@ class Highway:
     def __init__(self, render_mode=None, **config):
         self.batch = batch = HighwayBatch(1, render_mode=render_mode, **config)
         self.render_mode, self.config = batch.render_mode, batch.config
-        self.lanes, self.n_vehicles, self.lane_width = batch.lanes, batch.n_vehicles, batch.lane_width
+        self.lanes, self.n_vehicles = batch.lanes, batch.n_vehicles
+        self.lane_width = batch.lane_width
         self.substeps, self.dt, self.max_steps = batch.substeps, batch.dt, batch.max_steps
         self.v_min, self.v_max, self.lidar = batch.v_min, batch.v_max, batch.lidar
         self.action_space, self.observation_space = batch.action_space, batch.observation_space
@@ -1164,10 +1152,8 @@ class Highway:
         return functools.partial(Highway, self.render_mode, **self.config), ()
 
 
-# ----------------------------------------------------------------------------------------------
-# PLUMBING: the highway in gymnasium's registry, where gymnasium is installed. Nothing above
-# needs gymnasium, and this module never imports it at load: its classes are made on first use.
-# ----------------------------------------------------------------------------------------------
+# ---------- PLUMBING: the highway in gymnasium's registry, where gymnasium is installed
+# (nothing above needs it; its classes are made on first use).
 GYMNASIUM_ID = "ailrs/Highway-v0"
 
 
@@ -1304,9 +1290,7 @@ def _gymnasium_classes():
     return HighwayEnv, HighwayVectorEnv
 
 
-# ----------------------------------------------------------------------------------------------
-# The command line, and the helpers the other command lines share (expert.py, ailrs.py)
-# ----------------------------------------------------------------------------------------------
+# ---------- The command line, and the helpers of expert.py's and ailrs.py's
 def simple_policy(obs):
     """A deliberately naive driver for the demo: speed up, pass slow cars on a free side."""
     left, right, front = obs[-6], obs[-5], obs[-4]
