@@ -254,20 +254,13 @@ def check_config(c, size=1):
 
 
 def reset_slots(c, ego_lane):
-    """Candidate (lane, x) places for traffic at reset (config `c`), relative to an ego at x = 0.
-
-    Slots are SPAWN_SPACING apart in each lane; none lies within 40 m ahead / 30 m behind
-    the ego in its own lane, nor within 12 m of it in any lane, so the ego starts with room.
-    """
+    """Candidate (lane, x) places for traffic at reset (config `c`), the ego at x = 0:
+    SPAWN_SPACING apart in each lane, none within 40 m ahead / 30 m behind the ego in its lane
+    nor within 12 m of it in any lane, so that the ego starts with room."""
     xs = np.arange(-c["traffic_behind"] + SPAWN_JITTER, c["traffic_ahead"] - SPAWN_JITTER,
                    SPAWN_SPACING)
-    slots = []
-    for lane in range(c["lanes"]):
-        for x in xs:
-            if abs(x) < 12.0 or (lane == ego_lane and -30.0 < x < 40.0):
-                continue
-            slots.append((lane, float(x)))
-    return slots
+    return [(lane, float(x)) for lane in range(c["lanes"]) for x in xs
+            if not (abs(x) < 12.0 or (lane == ego_lane and -30.0 < x < 40.0))]
 
 
 def reset_traffic(c, rng, ego_lane, ego_speed_kmh, traffic=None):
@@ -318,15 +311,17 @@ def place_scene(c, traffic, x, lane_from, v0):
 
 
 # ---------- Tiny stand-ins for gymnasium.spaces.Discrete and Box.
-class Discrete:
+class _Space:
+    def seed(self, seed=None):
+        self.np_random = np.random.default_rng(seed)
+
+
+class Discrete(_Space):
     """The integers {0, ..., n − 1}, like ``gymnasium.spaces.Discrete``."""
 
     def __init__(self, n, seed=None):
         self.n, self.shape, self.dtype = int(n), (), np.int64
         self.seed(seed)
-
-    def seed(self, seed=None):
-        self.np_random = np.random.default_rng(seed)
 
     def sample(self):
         return int(self.np_random.integers(self.n))
@@ -334,20 +329,14 @@ class Discrete:
     def contains(self, x):
         return _as_action(x, self.n) is not None
 
-    def __repr__(self):
-        return f"Discrete({self.n})"
 
-
-class Box:
+class Box(_Space):
     """A box [low, high]^shape of floats, like ``gymnasium.spaces.Box``."""
 
     def __init__(self, low, high, shape, dtype=np.float32, seed=None):
         self.low, self.high = float(low), float(high)
         self.shape, self.dtype = tuple(shape), np.dtype(dtype)
         self.seed(seed)
-
-    def seed(self, seed=None):
-        self.np_random = np.random.default_rng(seed)
 
     def sample(self):
         return self.np_random.uniform(self.low, self.high, self.shape).astype(self.dtype)
@@ -356,9 +345,6 @@ class Box:
         x = np.asarray(x)
         return (x.shape == self.shape and np.can_cast(x.dtype, self.dtype, "same_kind")
                 and bool(np.all((x >= self.low) & (x <= self.high))))
-
-    def __repr__(self):
-        return f"Box({self.low}, {self.high}, {self.shape}, {self.dtype})"
 
 
 def _as_action(action, n):
@@ -499,13 +485,8 @@ PYMUNK_CALLS = ("batch.get_body_layout", "batch.get_space_bodies", "batch.set_sp
 def pymunk_problem():
     """None where the installed pymunk has every call this file makes; otherwise one line that
     names the version, what it lacks and the versions that work."""
-    missing = []
-    for name in PYMUNK_CALLS:
-        owner = pymunk
-        for part in name.split("."):
-            owner = getattr(owner, part, None)
-        if owner is None:
-            missing.append("pymunk." + name)
+    missing = [f"pymunk.{name}" for name in PYMUNK_CALLS if functools.reduce(
+        lambda owner, part: getattr(owner, part, None), name.split("."), pymunk) is None]
     if not missing:
         return None
     return (f"pymunk {getattr(pymunk, 'version', '?')} lacks {', '.join(missing)}: the highway "
@@ -670,13 +651,10 @@ class HighwayBatch:
 
     # ---------------------------------- a decision step: the five phases, each with its helpers
     def step(self, actions):
-        """Advance every running episode one decision step; ended episodes are left as they are.
-
-        ``actions``: (B,) ints, one per episode (those of ended episodes are ignored).
-        Returns ``(observations (B, n_obs), rewards (B,), terminated (B,), truncated (B,),
-        info)``, info a dict of (B,) arrays; an ended episode's row repeats its last
-        observation with reward 0 and both flags False. The five phases follow, in order.
-        """
+        """Advance every running episode one decision step with ``actions`` (B,) (those of ended
+        episodes are ignored). Returns ``(observations, rewards, terminated, truncated, info)``,
+        each (B, ...); an ended episode's row repeats its last observation, reward 0, flags
+        False. The five phases follow, in order."""
         active = ~self.done                    # the episodes that take this step
         if not active.any():
             raise RuntimeError("call reset() before step(), and again after an episode ends "
@@ -693,10 +671,9 @@ class HighwayBatch:
                                                                           terms)
 
     def _supervisor_decision(self, active, actions):
-        """Phase 1, the paper's decision: each ego's ADAS command changes its cruise set-speed
-        or starts, continues or aborts a lane change. Returns the (B,) masks of the LEFT/RIGHT
-        decisions that are lane changes and of those that are violations (towards a road
-        edge)."""
+        """Phase 1, the paper's decision: each ego's ADAS command changes its set-speed or starts,
+        continues or aborts a lane change. Returns the (B,) masks of the LEFT/RIGHT decisions
+        that are lane changes and of those that are violations (towards a road edge)."""
         c = self.config
         set_speed = self.set_speed   # a view: writing to it sets the egos' set-speeds
         faster = active & (actions == ACCELERATE)
@@ -769,10 +746,9 @@ class HighwayBatch:
             self.y[b] = self._lateral_position(b)
 
     def _find_leaders(self, episodes=None):
-        """Find each vehicle's leader in `episodes` (None: all): the nearest vehicle ahead
-        occupying one of its lanes (O(n²) in numpy, cheaper than sorting per lane in Python).
-        Called at each decision step and when a lane change starts or completes: in between,
-        occupancy does not change and IDM keeps every vehicle behind its leader."""
+        """Each vehicle's leader in `episodes` (None: all), the nearest vehicle ahead in one of its
+        lanes (O(n²) in numpy): at each decision step and when a lane change starts or ends (in
+        between, occupancy does not change and IDM keeps every vehicle behind its leader)."""
         if episodes is not None and len(episodes) == 0:
             return
         everyone = episodes is None or len(episodes) == self.size
@@ -815,10 +791,9 @@ class HighwayBatch:
         self._find_leaders(episodes[start.any(axis=1)])
 
     def _physics(self, active):
-        """Phase 3, ``physics_hz / decision_hz`` substeps of IDM and the lane changes, with
-        pymunk's collision detection. An episode whose ego touches another vehicle in a
-        substep moves no further after it. Returns the (B,) mask of the episodes that collided
-        and the number of vehicles each ego passed."""
+        """Phase 3, the substeps of IDM and the lane changes, with pymunk's collision detection
+        (an episode whose ego touches another vehicle moves no further). Returns (B,): which
+        collided, and how many vehicles each ego passed."""
         ahead_before = self.x[:, 1:] > self.x[:, :1]
         running = active.copy()     # not yet touched another vehicle in this decision step
         for substep in range(self.substeps):
@@ -886,11 +861,10 @@ class HighwayBatch:
         return y_from + (y_to - y_from) * smoothstep(self.lane_change_progress[episodes])
 
     def _sync_needed(self, last_substep):
-        """(B,) bool: the episodes whose pymunk space must get this substep's poses: after the
-        last substep every one (the LIDAR reads the space), before it those with a vehicle's
-        centre within CONTACT_RADIUS of the ego's. Skipping the others changes nothing: pymunk
-        reports a contact only between boxes that overlap, and the next synced substep sees
-        every box where it is."""
+        """(B,) bool: the episodes whose space gets this substep's poses: after the last every one
+        (for the LIDAR), before it those with a vehicle within CONTACT_RADIUS of the ego (pymunk
+        reports a contact only between boxes that overlap, so skipping the others changes
+        nothing)."""
         if last_substep:
             return np.ones(self.size, dtype=bool)
         dx = self.x[:, 1:] - self.x[:, :1]
@@ -898,9 +872,8 @@ class HighwayBatch:
         return np.any(dx * dx + dy * dy < CONTACT_RADIUS ** 2, axis=1)
 
     def _outcome(self, active, change_decided, violation, passed, collided):
-        """Phase 4: the counters, the reward and its terms (`paper_reward`), and whether
-        each episode ended: terminated by a collision, truncated by the time (or distance)
-        limit. Returns (reward, terms, terminated, truncated), each (B,)."""
+        """Phase 4: the counters, the reward (`paper_reward`), and the ends: terminated by a
+        collision, truncated by the limits. Returns (reward, terms, terminated, truncated)."""
         c = self.config
         self.steps += active
         self.counters["overtakes"] += passed
@@ -940,8 +913,7 @@ class HighwayBatch:
         return obs
 
     def _info(self, episodes, terms):
-        """The info of `episodes`: a dict of arrays, the reward terms, the counters since
-        the reset, speed and set-speed (km/h), lane, distance (m) and time (s)."""
+        """The info of `episodes`, a dict of arrays (see the module docstring)."""
         info = {key: value[episodes] for key, value in terms.items()}
         info.update({key: value[episodes].copy() for key, value in self.counters.items()})
         info.update(speed=self.v[episodes, 0] / KMH, set_speed=self.set_speed[episodes] / KMH,
@@ -954,9 +926,9 @@ class HighwayBatch:
         return {key: np.zeros(self.size) for key in REWARD_TERMS}
 
     def info_of(self, b, info):
-        """Episode b's entries of a batch info dict, as plain Python numbers (as `Highway`
-        returns them)."""
+        """Episode b's entries of a batch info dict, as plain Python numbers (as `Highway`'s)."""
         return {key: value[b].item() for key, value in info.items()}
+
     def render(self, b=0):
         """A top-down text picture of episode b (`render_ansi`), or None without render_mode."""
         return render_ansi(self, b) if self.render_mode == "ansi" else None
@@ -972,12 +944,9 @@ class HighwayBatch:
 
 # ---------- Rendering: a batch's episode as text (``render_mode="ansi"``)
 def render_ansi(batch, b):
-    """A top-down text picture of episode b of `batch`: lanes as rows (leftmost on top), 2 m a
-    character.
-
-    ``E`` is the ego, ``#`` other vehicles, ``=`` the guard rails; the view spans 40 m
-    behind to 100 m ahead of the ego.
-    """
+    """A top-down text picture of episode b of `batch`, lanes as rows (leftmost on top), 2 m a
+    character, 40 m behind to 100 m ahead of the ego: ``E`` the ego, ``#`` the others, ``=``
+    the guard rails."""
     if not batch._ever_reset[b]:
         raise RuntimeError("call reset() before render()")
     metres_per_char, behind, ahead = 2.0, 40.0, 100.0
@@ -1003,13 +972,11 @@ def render_ansi(batch, b):
 
 
 class PymunkWorld:
-    """PLUMBING: the pymunk side of a batch: one space an episode, for the batch's life, with
-    the guard rails and one box per vehicle (index 0 the ego). numpy holds the true state;
-    `sync` copies poses into the spaces and steps each. Every body has zero velocity, so a step
-    moves nothing, but it refreshes the cached bounding boxes (the LIDAR's queries use them) and
-    runs the collision detection, which sets ``touched[b]`` when episode b's ego touches
-    another vehicle. The others are kinematic; the ego is a dynamic body (chipmunk collides only
-    pairs with one) with a sensor shape (collisions are reported, never resolved)."""
+    """PLUMBING: the pymunk side of a batch, a space an episode with the rails and a box a
+    vehicle (0 the ego). numpy holds the state; `sync` copies poses in and steps each space: at
+    zero velocity nothing moves, but the cached bounding boxes (the LIDAR's) are refreshed and
+    collision detection sets ``touched[b]`` when episode b's ego touches another vehicle. The
+    ego is a dynamic body (chipmunk collides only pairs with one) with a sensor shape."""
 
     def __init__(self, size, n_vehicles, road_width, rail_length, dt):
         self.dt, self.n_bodies = dt, n_vehicles + 1
@@ -1087,13 +1054,9 @@ def _row(name):
 
 
 class Highway:
-    """The highway environment, gymnasium-style: one episode, a `HighwayBatch` of one.
-
-    Every keyword of ``DEFAULTS`` can be given: ``Highway(lanes=4, vehicles=50, ...)``.
-    ``render_mode`` is None or ``"ansi"`` (``render()`` then returns a text picture).
-    ``batch_of(size)`` makes a `HighwayBatch` of the same configuration, for stepping many
-    episodes at once.
-    """
+    """The highway environment, gymnasium-style: one episode, a `HighwayBatch` of one. Every
+    keyword of ``DEFAULTS`` can be given (``Highway(lanes=4, vehicles=50)``); ``render_mode``:
+    None or ``"ansi"``; ``batch_of(size)``: a `HighwayBatch` of the same configuration."""
 
     metadata = HighwayBatch.metadata
     x, y, v, v0 = _row("x"), _row("y"), _row("v"), _row("v0")
@@ -1138,15 +1101,6 @@ class Highway:
 
     def close(self):
         pass
-
-    def _sync_space(self):
-        self.batch.world.sync([0], self.batch.x, self.batch.y, self.batch.heading)
-
-    def _observation(self):
-        return self.batch._observations(np.array([0]))[0]
-
-    def _ego_lane(self):
-        return int(self.batch._ego_lanes()[0])
 
     def __reduce__(self):   # as HighwayBatch's: the configuration, not the episode
         return functools.partial(Highway, self.render_mode, **self.config), ()
@@ -1304,10 +1258,9 @@ def simple_policy(obs):
 
 
 def episode(env, policy, seed):
-    """One episode of ``policy`` (obs → action) from ``env.reset(seed=seed)`` until the env ends
-    it: yields (obs, action, reward, info) a step, the observation acted on and what the step
-    gave back. The one episode loop of `play` and the expert's recordings (`expert.run_episode`);
-    `ailrs.rollout` has Algorithm 1's own, which runs on any env with numpy alone."""
+    """One episode of ``policy`` (obs → action) from ``env.reset(seed=seed)``: yields (obs,
+    action, reward, info) a step, the observation acted on and what the step gave back. The
+    episode loop of `play` and `expert.run_episode` (`ailrs.rollout` has Algorithm 1's own)."""
     obs, _ = env.reset(seed=seed)
     while True:
         action = policy(obs)
@@ -1336,11 +1289,9 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-# One rule for the seeds of every command line: a whole number from 0 to SEED_MAX. (An episode
-# seed plus an episode index, or a training seed, then always fits numpy's int64.)
+# One rule for the seeds of every command line, 0 to SEED_MAX (an episode seed plus an episode
+# index, or a training seed, then always fits numpy's int64).
 SEED_MAX = 2**32 - 1
-
-
 SEED = number_in(int, 0, SEED_MAX)
 
 
@@ -1372,11 +1323,9 @@ _TERMINATING = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP")
 
 def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
-    the file system: Ctrl-C exits with 130, SIGTERM with 143 and SIGHUP with 129, each with one
-    line; printing never fails on an output encoding without θ or ± (they print as "?"); an
-    OSError (a path that is missing, read-only, a file where a folder should be, ...) exits
-    with 1 and one line naming the path and what is wrong with it. A pymunk this file cannot
-    run on exits with 1 and one line before anything starts (see `pymunk_problem`)."""
+    the file system: Ctrl-C exits 130, SIGTERM 143, SIGHUP 129, each with one line; an OSError
+    exits 1 with one line naming the path; so does a pymunk this file cannot run on. Printing
+    never fails on an output encoding without θ or ± (they print as "?")."""
     for stream in (sys.stdout, sys.stderr):   # any output encoding: "?" for what it lacks
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="replace")

@@ -108,7 +108,7 @@ def test_lateral_offset_from_the_guard_rails():
     assert ex.lateral_offset(obs) == pytest.approx(0.0, abs=0.05)
     env.step(LEFT)
     obs, *_ = env.step(KEEP)
-    true = env.y[0] - (env._ego_lane() + 0.5) * env.lane_width
+    true = env.y[0] - (int(env.batch._ego_lanes()[0]) + 0.5) * env.lane_width
     assert ex.lateral_offset(obs) == pytest.approx(true, abs=0.1)
 
 

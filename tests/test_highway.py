@@ -522,8 +522,8 @@ def test_guard_rails_outlast_the_longest_episode():
     env = Highway(vehicles=0, episode_seconds=3600.0)
     env.reset(seed=0)
     env.x[0] = 3600.0 * env.v_max  # where an hour at top speed ends
-    env._sync_space()
-    obs = env._observation()
+    env.batch.world.sync([0], env.batch.x, env.batch.y, env.batch.heading)
+    obs = env.batch._observations(np.array([0]))[0]
     assert obs[env.lidar.n_rays // 4] < 1.0 and obs[3 * env.lidar.n_rays // 4] < 1.0
 
 
