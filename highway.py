@@ -15,15 +15,13 @@ Actions, one a decision step (``decision_hz`` a second)::
     LEFT        3  change one lane to the left
     RIGHT       4  change one lane to the right
 
-Between decisions ``physics_hz / decision_hz`` substeps run the ADAS functions: adaptive cruise
-control (IDM towards the set-speed behind the nearest vehicle ahead in any lane the ego
-occupies, so keeping the lane never rear-ends anyone), and a lane change, a smooth manoeuvre of
-``lane_change_seconds``: KEEP / ACCELERATE / DECELERATE and the same direction let it run on,
-the opposite direction steers back. A change towards a road edge is a *violation*: counted, no
-more. A lane change is *counted* (``info["lane_changes"]``) when the lane that holds the ego's
-centre differs from the last step's, as in the paper's simulator; its reward is paid per LEFT /
-RIGHT *decision*. So a change aborted before the centre crossed costs reward but counts nothing,
-and one aborted after it counts twice.
+Between decisions ``physics_hz / decision_hz`` substeps run the ADAS functions: cruise control
+(IDM towards the set-speed behind the nearest vehicle ahead in any lane the ego occupies) and
+lane changes of ``lane_change_seconds`` (the same direction or no direction lets one run on,
+the opposite steers back; towards a road edge it is a *violation*: counted, no more). A lane
+change is *counted* (``info["lane_changes"]``) when the lane that holds the ego's centre differs
+from the last step's, as in the paper's simulator; its reward is paid per LEFT / RIGHT
+*decision*: a change aborted before the centre crossed costs reward but counts nothing.
 
 Observation: float32, ``n_rays + 6`` values in [0, 1] (`observation_extras`; the LIDAR: lidar.py)::
 
@@ -57,14 +55,8 @@ RESPAWN_SPREAD inside the window's end, into a lane with RESPAWN_GAP free, else 
 step); both lie beyond the LIDAR's range, so nobody pops up in view. `HighwayBatch` steps B
 episodes in lockstep (a leading episode axis, a pymunk space each); `Highway` is a batch of one,
 and episode b of a batch reset with seed s is, bit for bit, ``Highway().reset(seed=s)``.
-
-Top to bottom: the configuration (DEFAULTS, CONFIG_RANGES with the MAX_* bound of every size,
-check_config), the traffic at reset, the spaces, the traffic models (IDM; MOBIL after Kesting,
-Treiber & Helbing 2007), the reward, the observation's extras, the world (HighwayBatch, whose
-`step` runs five phases: the supervisor's decision, the other drivers, the physics substeps,
-the outcome, the observation), gymnasium, the command line. Importing this module registers
-``ailrs/Highway-v0`` where gymnasium is already imported; it never imports gymnasium.
-``python highway.py`` shows a short drive in the terminal.
+Importing this module registers ``ailrs/Highway-v0`` where gymnasium is already imported (it
+never imports gymnasium). ``python highway.py`` shows a short drive in the terminal.
 """
 
 import argparse
@@ -93,8 +85,7 @@ REWARD_TERMS = ("reward_longitudinal", "reward_lane_change", "reward_overtake",
                 "reward_violation", "reward_collision")
 
 KMH = 1.0 / 3.6          # one km/h in m/s
-CAR_LENGTH = 5.0         # m, every vehicle (ego included) is a 5 m × 2 m box
-CAR_WIDTH = 2.0
+CAR_LENGTH, CAR_WIDTH = 5.0, 2.0   # m: every vehicle (ego included) is a 5 m × 2 m box
 
 # IDM (longitudinal) and MOBIL (lane change) parameters: highway-env's defaults.
 IDM_ACC_MAX = 3.0        # a_max, m/s²
@@ -107,8 +98,7 @@ MOBIL_GAIN = 0.2         # Δa_th, m/s²: MOBIL's incentive threshold (politenes
 MOBIL_SAFE_BRAKE = 2.0   # b_safe, m/s²: the new follower may not have to brake harder
 
 # Spacing of traffic at reset and on recycling (centre to centre, same lane).
-SPAWN_SPACING = 20.0     # m between reset slots (each jittered by at most ±SPAWN_JITTER)
-SPAWN_JITTER = 5.0
+SPAWN_SPACING, SPAWN_JITTER = 20.0, 5.0   # m between reset slots, each jittered by ±5 m at most
 RESPAWN_GAP = 25.0       # m free on both sides of a recycled vehicle in its new lane
 RESPAWN_SPREAD = 40.0    # m, a recycled vehicle lands up to this far inside the window's end
 
@@ -116,8 +106,7 @@ RESPAWN_SPREAD = 40.0    # m, a recycled vehicle lands up to this far inside the
 # 2 × 2.69 m; below this distance from the ego, a substep's poses go to pymunk (see _sync_needed).
 CONTACT_RADIUS = 2.0 * math.hypot(CAR_LENGTH / 2, CAR_WIDTH / 2) + 1.0
 
-# pymunk shape-filter categories.
-CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100
+CAT_EGO, CAT_VEHICLE, CAT_RAIL = 0b001, 0b010, 0b100   # pymunk shape-filter categories
 
 # ---------- The configuration: every setting's default, what it may be, and the checks
 def number_in(kind, low, high=None, *, above=False):
@@ -219,9 +208,9 @@ def check_config(c, size=1):
         if key == "traffic_kmh":
             lo_hi = c[key]
             if not (isinstance(lo_hi, (tuple, list, np.ndarray)) and len(lo_hi) == 2
-                    and all(map(_KMH.accepts, lo_hi)) and lo_hi[0] <= lo_hi[1]):
+                    and all(map(rule[key].accepts, lo_hi)) and lo_hi[0] <= lo_hi[1]):
                 raise ValueError(f"traffic_kmh must be (low, high) with low <= high, each "
-                                 f"{_KMH.allowed}; got {lo_hi!r}")
+                                 f"{rule[key].allowed}; got {lo_hi!r}")
         elif not (key == "episode_distance" and c[key] is None):
             rule[key].check(key, c[key])
     if c["physics_hz"] % c["decision_hz"]:
@@ -240,11 +229,10 @@ def check_config(c, size=1):
                              "traffic appears out of view")
     capacity = len(reset_slots(c, 0))
     if c["vehicles"] > capacity:
-        raise ValueError(
-            f"vehicles={c['vehicles']} do not fit: at most {capacity} for lanes={c['lanes']} "
-            f"(one per {SPAWN_SPACING:g} m of lane in the "
-            f"{c['traffic_behind'] + c['traffic_ahead']:g} m traffic window, "
-            "minus the ego's clearance)")
+        raise ValueError(f"vehicles={c['vehicles']} do not fit: at most {capacity} for lanes="
+                         f"{c['lanes']} (one per {SPAWN_SPACING:g} m of lane in the "
+                         f"{c['traffic_behind'] + c['traffic_ahead']:g} m traffic window, "
+                         "minus the ego's clearance)")
     n = int(c["vehicles"]) + 1
     rule["batch_vehicles"].check(f"size × (vehicles + 1), the batch's vehicles ({size} × {n})",
                                  size * n)
@@ -298,16 +286,14 @@ def place_scene(c, traffic, x, lane_from, v0):
         raise ValueError(f"traffic has {len(rows)} vehicles but the env was built with "
                          f"vehicles={n_vehicles}")
     for i, (lane, xi, kmh) in enumerate(rows, start=1):
-        if not (0 <= lane < lanes and math.isfinite(xi) and math.isfinite(kmh)
-                and kmh >= 0):
+        if not (0 <= lane < lanes and math.isfinite(xi) and math.isfinite(kmh) and kmh >= 0):
             raise ValueError(f"traffic entry {i - 1} {rows[i - 1]}: lane must be in "
                              f"0..{lanes - 1}, x finite, speed_kmh >= 0")
         lane_from[i], x[i], v0[i] = lane, xi, kmh * KMH
     for lane in range(lanes):  # the ego (x = 0) included
         xs = np.sort(x[lane_from == lane])
         if np.any(np.diff(xs) < CAR_LENGTH):
-            raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in "
-                             f"lane {lane}")
+            raise ValueError(f"traffic: two vehicles (or one and the ego) overlap in lane {lane}")
 
 
 # ---------- Tiny stand-ins for gymnasium.spaces.Discrete and Box.
@@ -520,8 +506,7 @@ class HighwayBatch:
         self.v_min, self.v_max = c["speed_min_kmh"] * KMH, c["speed_max_kmh"] * KMH
         self.lidar = Lidar(int(c["n_rays"]), float(c["lidar_range"]))
         self.max_steps = int(round(c["episode_seconds"] * int(c["decision_hz"])))
-        # Other drivers reconsider their lane once a second, as in highway-env.
-        self.mobil_every = int(c["decision_hz"])
+        self.mobil_every = int(c["decision_hz"])   # MOBIL once a second, as in highway-env
 
         self.action_space = Discrete(len(ACTION_NAMES))
         self.observation_space = Box(0.0, 1.0, (self.lidar.n_rays + len(OBSERVATION_EXTRAS),))
@@ -588,8 +573,7 @@ class HighwayBatch:
         rng = self.np_random[b] if seed is None else np.random.default_rng(seed)
         if options is not None and not isinstance(options, dict):
             raise ValueError(f"reset options must be a dict or None, got {options!r:.60}")
-        options = dict(options or {})
-        allowed = ["ego_lane", "ego_speed_kmh", "traffic"]
+        options, allowed = dict(options or {}), ["ego_lane", "ego_speed_kmh", "traffic"]
         unknown = [key for key in options if key not in allowed]
         if unknown:
             raise ValueError(f"unknown reset options {unknown!r:.100}; allowed: {allowed}")
@@ -609,14 +593,11 @@ class HighwayBatch:
         self.lane_to[b], self.v[b], self.lane_change_progress[b], self.heading[b] = \
             lane_from, v0, 1.0, 0.0
         self.y[b] = self._lateral_position(b)
-        self.steps[b], self.time[b] = 0, 0.0
+        self.steps[b], self.time[b], self.counted_lane[b] = 0, 0.0, ego_lane
         for counter in self.counters.values():
             counter[b] = 0
-        self.counted_lane[b] = ego_lane
         self.world.sync([b], self.x, self.y, self.heading)
-        self.world.touched[b] = False
-        self.done[b] = False
-        self._ever_reset[b] = True
+        self.world.touched[b], self.done[b], self._ever_reset[b] = False, False, True
         if observe:
             episodes = np.array([b])
             self._obs[b] = self._observations(episodes)[0]
@@ -632,9 +613,8 @@ class HighwayBatch:
         actions (B, T), rewards (B, T), infos, lengths (B,))``: episode b is its first
         ``lengths[b]`` steps, ``infos[t]`` step t's info (`info_of`: one episode's)."""
         obs, _ = self.reset(seeds)
-        running = ~self.done
+        running, lengths = ~self.done, np.zeros(self.size, dtype=np.int64)
         observations, actions, rewards, infos = [], [], [], []
-        lengths = np.zeros(self.size, dtype=np.int64)
         while running.any():
             action = np.asarray(act(obs, running))
             observations.append(obs)
@@ -711,9 +691,8 @@ class HighwayBatch:
         return changing | start
 
     def _traffic_decisions(self, active):
-        """Phase 2, the other drivers: traffic that left the window comes back at its other end,
-        every vehicle finds its leader (IDM follows it), and MOBIL picks lane changes once a
-        second."""
+        """Phase 2, the other drivers: traffic that left the window comes back, every vehicle
+        finds its leader (IDM follows it), and MOBIL picks lane changes once a second."""
         self._recycle_traffic(active)
         self._find_leaders(None if active.all() else np.flatnonzero(active))
         self._traffic_lane_changes(active & (self.steps % self.mobil_every == 0))
@@ -841,8 +820,7 @@ class HighwayBatch:
         self.time = np.where(running, self.time + dt, self.time)
 
     def _leader_gaps(self, episodes=None):
-        """Bumper gap to (inf if none) and speed of each vehicle's leader, in `episodes`
-        (None: all)."""
+        """Bumper gap to (inf: none) and speed of each vehicle's leader, in `episodes` or all."""
         if episodes is None:
             x, v, lead, has_lead, b = self.x, self.v, self._lead, self._has_lead, self._episodes
         else:
@@ -861,10 +839,9 @@ class HighwayBatch:
         return y_from + (y_to - y_from) * smoothstep(self.lane_change_progress[episodes])
 
     def _sync_needed(self, last_substep):
-        """(B,) bool: the episodes whose space gets this substep's poses: after the last every one
-        (for the LIDAR), before it those with a vehicle within CONTACT_RADIUS of the ego (pymunk
-        reports a contact only between boxes that overlap, so skipping the others changes
-        nothing)."""
+        """(B,) bool: the episodes whose space gets this substep's poses: all after the last (for
+        the LIDAR), before it those with a vehicle within CONTACT_RADIUS of the ego (pymunk sees
+        a contact only between boxes that overlap: skipping the others changes nothing)."""
         if last_substep:
             return np.ones(self.size, dtype=bool)
         dx = self.x[:, 1:] - self.x[:, :1]
@@ -884,14 +861,12 @@ class HighwayBatch:
         self.counters["collision"] |= collided
         reward, terms = paper_reward(self.v[:, 0], self.v_min, self.v_max, active,
                                      change_decided, violation, passed, collided)
-        terminated = collided
-        distance = self.x[:, 0]   # from x = 0 at the reset
         limit = self.steps >= self.max_steps
-        if c["episode_distance"] is not None:
-            limit = limit | (distance >= c["episode_distance"])
-        truncated = active & ~terminated & limit
-        self.done |= terminated | truncated
-        return reward, terms, terminated, truncated
+        if c["episode_distance"] is not None:   # the distance from x = 0 at the reset
+            limit = limit | (self.x[:, 0] >= c["episode_distance"])
+        truncated = active & ~collided & limit   # terminated: collided
+        self.done |= collided | truncated
+        return reward, terms, collided, truncated
 
     def _ego_lanes(self, episodes=slice(None)):
         """The lane that holds each ego's centre, in `episodes` (default all)."""
@@ -917,8 +892,7 @@ class HighwayBatch:
         info = {key: value[episodes] for key, value in terms.items()}
         info.update({key: value[episodes].copy() for key, value in self.counters.items()})
         info.update(speed=self.v[episodes, 0] / KMH, set_speed=self.set_speed[episodes] / KMH,
-                    lane=self._ego_lanes(episodes),
-                    distance=self.x[episodes, 0],
+                    lane=self._ego_lanes(episodes), distance=self.x[episodes, 0],
                     time=self.time[episodes].copy())
         return info
 
@@ -1071,8 +1045,8 @@ class Highway:
         self.substeps, self.dt, self.max_steps = batch.substeps, batch.dt, batch.max_steps
         self.v_min, self.v_max, self.lidar = batch.v_min, batch.v_max, batch.lidar
         self.action_space, self.observation_space = batch.action_space, batch.observation_space
-        world = batch.world
-        self.space, self.bodies, self.shapes = world.spaces[0], world.bodies[0], world.shapes[0]
+        self.space, self.bodies, self.shapes = (batch.world.spaces[0], batch.world.bodies[0],
+                                                batch.world.shapes[0])
 
     @property
     def np_random(self):
@@ -1203,10 +1177,8 @@ def _gymnasium_classes():
             self.num_envs, self.render_mode = self.batch.size, render_mode
             self.metadata = dict(self.metadata, render_fps=self.batch.config["decision_hz"])
             self.single_observation_space, self.single_action_space = single_spaces(self.batch)
-            self.observation_space = gymnasium.vector.utils.batch_space(
-                self.single_observation_space, self.num_envs)
-            self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space,
-                                                                   self.num_envs)
+            self.observation_space, self.action_space = (gymnasium.vector.utils.batch_space(
+                space, self.num_envs) for space in single_spaces(self.batch))
             self._autoreset = np.zeros(self.num_envs, dtype=bool)   # ended at the last step
 
         def reset(self, *, seed=None, options=None):
