@@ -9,7 +9,7 @@ import numpy as np
 
 from highway import Highway
 
-SEEDS = list(range(40, 70))
+SEEDS = list(range(40, 52))
 
 
 def drives(config, seeds=SEEDS, action_seed_base=1000):

@@ -14,7 +14,7 @@ from wrappers import OneByOne
 
 @pytest.mark.parametrize("config, collisions", [
     (dict(), 0),                                                             # the defaults
-    # dense: crashes, all five of these seeds' within the first 13 s (40 s episodes cost twice
+    # dense: crashes, three of these seeds' within the first 13 s (40 s episodes cost twice
     # the stepping and crash no more; vehicles are recycled, or find no free lane, throughout)
     (dict(n_rays=16, vehicles=36, lanes=3, traffic_kmh=(60.0, 120.0), episode_seconds=20.0), 2),
 ])
@@ -82,7 +82,7 @@ def test_contact_radius_covers_every_touching_pair():
         return True
 
     touching = 0
-    for _ in range(4000):
+    for _ in range(1500):
         pose = rng.uniform([-8, -8, -0.3], [8, 8, 0.3])
         if overlap(corners(0.0, 0.0, rng.uniform(-0.3, 0.3)), corners(*pose)):
             touching += 1

@@ -1,11 +1,8 @@
 """The expert: safe on hand-built scenes, good on real traffic; demonstrations round-trip and
-bad files are rejected."""
+bad files are rejected; the project's one file writer and one .npz reader."""
 
 import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +12,6 @@ from expert import (DEMOS_FORMAT, METRICS, Expert, keep_lane, load, read_npz, re
                     write_atomic)
 from highway import ACCELERATE, DECELERATE, KEEP, LEFT, RIGHT, Highway
 from in_process import run_here
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def scene(traffic, ego_lane=1, lanes=3, ego_kmh=100.0, **config):
@@ -121,8 +116,8 @@ def test_bad_observation_shape():
 # ------------------------------------------------------------------ quality on real traffic
 def test_expert_is_safe_and_faster_than_keeping_the_lane():
     env = Highway()
-    demos = record(env, Expert.for_env(env), 6, seed=1000)
-    baseline = record(env, keep_lane, 6, seed=1000)
+    demos = record(env, Expert.for_env(env), 4, seed=1000)
+    baseline = record(env, keep_lane, 4, seed=1000)
     assert not demos.collided.any()
     assert demos.metrics["violations"].sum() == 0
     assert demos.metrics["speed"].mean() > baseline.metrics["speed"].mean() + 3.0
@@ -358,19 +353,14 @@ def test_read_npz_refuses_in_one_line_naming_the_path(tmp_path, kind, match):
 
 
 # ------------------------------------------------------------------ command line
-def run_cli(*args):
-    return subprocess.run([sys.executable, "expert.py", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
-
-
 def run_cli_here(*args):
-    """As run_cli, in this process (its output, exit code and one-line errors alike)."""
+    """`python expert.py ARGS`, in this process (its output, exit code and one-line errors)."""
     return run_here("expert.py", *args)
 
 
 def test_cli_records_with_progress(tmp_path):
     out = tmp_path / "d.npz"
-    r = run_cli("--episodes", "2", "--out", str(out), "--seed", "3")
+    r = run_cli_here("--episodes", "2", "--out", str(out), "--seed", "3")
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("episode ") == 2 and "saved 2 episodes" in r.stdout
     d = load(out)

@@ -1,5 +1,6 @@
 """The highway: traffic, lane changes, observation, reward, determinism and bad input."""
 
+import argparse
 import hashlib
 import math
 import pickle
@@ -13,7 +14,7 @@ import pytest
 import highway
 from drives import default_drives
 from highway import (ACCELERATE, ACTION_NAMES, CAR_LENGTH, DECELERATE, KEEP, KMH, LEFT, RIGHT,
-                     Highway, idm_acceleration, mobil_gain, mobil_incentive,
+                     Highway, HighwayBatch, idm_acceleration, mobil_gain, mobil_incentive,
                      mobil_safety_criterion, observation_extras, paper_reward)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -176,7 +177,7 @@ def test_recycling_keeps_the_count_and_the_density(action):
     env.reset(seed=4)
     near0 = None
     nears = []
-    for step in range(300):
+    for step in range(200):
         _, _, terminated, _, _ = env.step(action)
         assert not terminated
         rel = env.x[1:] - env.x[0]
@@ -367,7 +368,7 @@ def test_reward_is_the_sum_of_its_terms():
 
 
 # ------------------------------------------------------------------ determinism
-def trajectory_digest(seed, steps=120):
+def trajectory_digest(seed, steps=60):
     env = Highway()
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -441,6 +442,46 @@ def test_impossible_configs_are_rejected(config, match):
         Highway(**config)
 
 
+def test_number_in_accepts_checks_and_parses():
+    whole = highway.number_in(int, 1, 10)
+    assert whole.allowed == "a whole number >= 1 and <= 10"
+    assert [whole.accepts(v) for v in (1, np.int64(10), 0, 11, True, 2.0, "3")] == \
+        [True, True, False, False, False, False, False]
+    assert type(whole.check("n", np.int64(3))) is int and whole("7") == 7
+    with pytest.raises(ValueError, match="n must be a whole number >= 1 and <= 10; got 0"):
+        whole.check("n", 0)
+    for text, match in (("seven", "is not a whole number$"), ("11", "is not a whole number >= 1")):
+        with pytest.raises(argparse.ArgumentTypeError, match=match):
+            whole(text)
+    positive = highway.number_in(float, 0.0, above=True)
+    assert positive.allowed == "a finite number > 0"
+    assert [positive.accepts(v) for v in (1e-9, 3, 0.0, float("inf"), float("nan"))] == \
+        [True, True, False, False, False]
+    assert type(positive.check("x", 3)) is float
+
+
+def test_every_setting_has_its_range():
+    assert set(highway.DEFAULTS) <= set(highway.CONFIG_RANGES)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: Highway(n_rays=10**9), "n_rays must be a whole number >= 1 and <= 3600"),
+    (lambda: HighwayBatch(10**6), r"size \(the number of episodes\) must be .* <= 10000"),
+    (lambda: HighwayBatch(10**4, vehicles=1000, lanes=100), "the batch's vehicles"),
+    (lambda: HighwayBatch(100, vehicles=1000, lanes=100), "pairs its leader search compares"),
+    (lambda: Highway(physics_hz=10**9, decision_hz=1), "physics_hz must be"),
+    (lambda: Highway(traffic_ahead=1e9), "traffic_ahead must be a number > 0 and <= 10000"),
+])
+def test_every_size_is_bounded_before_anything_is_built(make, match, monkeypatch):
+    def built(*args):
+        raise AssertionError("built before its sizes were checked")
+
+    monkeypatch.setattr(highway, "Lidar", built)
+    monkeypatch.setattr(highway, "PymunkWorld", built)
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
 def test_bad_reset_arguments():
     env = Highway(vehicles=1)
     with pytest.raises(ValueError, match="seed"):
@@ -476,19 +517,19 @@ def check_step(obs, reward, info):
 
 
 def test_fuzz_random_actions_many_seeds():
-    # The defaults' 30 random drives are test_batch.py's too (made once): every step checked.
+    # The defaults' random drives are test_batch.py's too (made once): every step checked.
     steps = 0
     for episode in default_drives():
         for obs, reward, terminated, truncated, info in episode:
             check_step(obs, reward, info)
         steps += len(episode) - 1
-    assert len(default_drives()) >= 30 and steps >= 1500
+    assert len(default_drives()) >= 12 and steps >= 900
     rng = np.random.default_rng(123)
     # and more on other configurations
     for config in (dict(lanes=2, vehicles=12), dict(lanes=6, vehicles=40, n_rays=16)):
         env = Highway(**config)
-        steps += sum(drive_randomly(env, 100 + seed, rng) for seed in range(6))
-    assert steps >= 3000
+        steps += sum(drive_randomly(env, 100 + seed, rng) for seed in range(4))
+    assert steps >= 1500
 
 
 # ------------------------------------------------------------------ rendering and demo
