@@ -1115,7 +1115,7 @@ def gymnasium_vector_env(num_envs, render_mode=None, **config):
     (``ailrs/Highway-v0``'s vector entry point) with NEXT_STEP autoreset: the step after an
     episode ends resets it (continuing its generator), ignoring its action; step for step
     ``SyncVectorEnv`` of `gymnasium_env`'s. ``reset(seed=s)`` seeds episode b with s + b."""
-    number_in(int, 1, MAX_BATCH).check("num_envs", num_envs)
+    CONFIG_RANGES["size"].check("num_envs", num_envs)   # before gymnasium builds anything
     vector_class = _gymnasium_classes()[1]
     if vector_class is None:
         import gymnasium
