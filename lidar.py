@@ -143,4 +143,3 @@ def chipmunk_segment_query():
         return lib.cpSpaceSegmentQueryFirst, ffi.new("cpSegmentQueryInfo *")
     except Exception:   # ImportError, AttributeError, cffi's error for an unknown struct
         return None
-

@@ -205,4 +205,3 @@ def test_360_rays_work():
     assert obs.shape == (366,)
     obs, *_ = env.step(0)
     assert np.all((obs >= 0) & (obs <= 1))
-
