@@ -3,6 +3,8 @@ bad files are rejected; the project's one file writer and one .npz reader."""
 
 import json
 import os
+import signal
+import stat
 
 import numpy as np
 import pytest
@@ -264,6 +266,9 @@ def test_write_atomic_writes_and_replaces(tmp_path):
     write_atomic(path, writing(b"one"))
     write_atomic(path, writing(b"two"))
     assert path.read_bytes() == b"two" and os.listdir(tmp_path) == ["f.bin"]
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask   # open()'s mode, not mkstemp's
 
 
 @pytest.mark.parametrize("kind", ["file", "symlink", "dangling symlink", "folder"])
@@ -312,11 +317,17 @@ def test_a_failing_write_leaves_the_old_file_and_no_temporary_file(tmp_path, exc
     assert exclusive or path.read_bytes() == b"old"
 
 
-def test_write_atomic_errors_name_the_path(tmp_path):
-    path = tmp_path / "missing-folder" / "f.bin"
+@pytest.mark.parametrize("where", ["a missing folder", "a folder"])
+def test_write_atomic_errors_name_the_path(tmp_path, where):
+    if where == "a folder":
+        path = tmp_path / "d"
+        path.mkdir()
+    else:
+        path = tmp_path / "missing-folder" / "f.bin"
     with pytest.raises(OSError) as error:
         write_atomic(path, writing(b"x"))
     assert error.value.filename == str(path)
+    assert os.listdir(tmp_path) == ([] if where == "a missing folder" else ["d"])
 
 
 def test_read_npz_reads_every_array(tmp_path):
@@ -347,8 +358,17 @@ def test_read_npz_refuses_in_one_line_naming_the_path(tmp_path, kind, match):
     elif kind == "npy":
         with open(path, "wb") as f:
             np.save(f, np.arange(3))
-    with pytest.raises(ValueError, match=match) as error:
-        read_npz(path)
+    def blocked(signum, frame):
+        raise TimeoutError("read_npz blocked")
+
+    previous = signal.signal(signal.SIGALRM, blocked)
+    signal.setitimer(signal.ITIMER_REAL, 10)     # an open that blocks fails the test
+    try:
+        with pytest.raises(ValueError, match=match) as error:
+            read_npz(path)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
     assert str(path) in str(error.value) and "\n" not in str(error.value)
 
 
