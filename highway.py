@@ -20,8 +20,8 @@ Between decisions ``physics_hz / decision_hz`` substeps run the ADAS functions: 
 lane changes of ``lane_change_seconds`` (the same direction or no direction lets one run on,
 the opposite steers back; towards a road edge it is a *violation*: counted, no more). A lane
 change is *counted* (``info["lane_changes"]``) when the lane that holds the ego's centre differs
-from the last step's, as in the paper's simulator; its reward is paid per LEFT / RIGHT
-*decision*: a change aborted before the centre crossed costs reward but counts nothing.
+from the last step's, as in the paper's simulator; its reward is paid per LEFT / RIGHT *decision*
+(mid-change too): aborted before the centre crossed it counts nothing, after it counts twice.
 
 Observation: float32, ``n_rays + 6`` values in [0, 1] (`observation_extras`; the LIDAR: lidar.py)::
 
