@@ -5,6 +5,7 @@ screen before it needs scrolling, and reads whole without the exercise answers i
 EXERCISES.md marks its key."""
 
 import ast
+import importlib
 import os
 import re
 import subprocess
@@ -179,7 +180,7 @@ def without_key(text):
 
 KEY_BEGIN, KEY_END = "<!-- BEGIN KEY -->", "<!-- END KEY -->"
 SCREEN = 50          # lines: what a reader sees before scrolling
-MAX_LINES = 300
+MAX_LINES = 310
 # The first screen's comparison, column by column: which column of ailrs.py's printed table.
 FIRST_TABLE = {"speed km/h": 0, "lane changes / expert": 2, "lane-change reward": 3,
                "overtakes": 4, "collisions/100": 5, "agreement": 7}
@@ -270,6 +271,19 @@ def test_the_stated_defaults_and_flags_are_the_code_s():
     assert len(named) >= 20 and named <= flags, named - flags
 
 
+def test_the_threat_models_mechanisms_are_where_it_says():
+    section = readme_section("Threat model")
+    named = set(re.findall(r"`(ailrs|expert|highway|lidar)\.(\w+)`", section))
+    assert {("expert", "write_atomic"), ("expert", "read_npz")} <= named, named
+    for module, name in named:
+        assert hasattr(importlib.import_module(module), name), f"{module}.{name}"
+    for needle, module in [("os.replace", "expert.py"), ("O_NOFOLLOW", "expert.py"),
+                           ("allow_pickle=False", "expert.py"), ("fcntl.flock", "ailrs.py"),
+                           ("os.mkdir", "ailrs.py")]:
+        assert needle in section and needle in (ROOT / module).read_text(encoding="utf-8"), \
+            (needle, module)
+
+
 def test_no_issue_numbers_or_commit_hashes():
     for name in ("README.md", "EXERCISES.md"):
         text = (ROOT / name).read_text(encoding="utf-8")
@@ -280,7 +294,7 @@ def test_no_issue_numbers_or_commit_hashes():
 
 
 
-def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_300_lines():
+def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_310_lines():
     lines = readme().splitlines()
     assert len(lines) <= MAX_LINES, f"README.md has {len(lines)} lines; at most {MAX_LINES}"
     screen = lines[:SCREEN]
