@@ -163,10 +163,11 @@ def entries(folder):
 
 
 def learned(folder):
-    """theta, the running statistic (whence mu, Sigma) and the discriminator of a run's
-    state.npz: the numbers a run computes, which its every replay must give bit for bit."""
+    """theta, the running statistic (whence mu, Sigma), the discriminator and the generator's
+    state in a run's state.npz: what a run computes, which its every replay must give bit for
+    bit."""
     with np.load(Path(folder) / "state.npz", allow_pickle=False) as f:
-        arrays = {key: f[key] for key in f.files if f[key].dtype.kind in "fi"
+        arrays = {key: f[key] for key in f.files if "rng" in key or f[key].dtype.kind in "fi"
                   and any(word in key.lower() for word in ("theta", "mean", "m2", "count",
                                                            "mu", "sigma", "weights", "bias"))}
     assert "theta" in arrays and len(arrays) >= 3, sorted(arrays)
