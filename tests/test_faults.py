@@ -348,8 +348,10 @@ def test_workers_end_within_3_s_of_the_trainers_sigkill(driver, tmp_path, method
         workers = descendants(proc.pid)
         assert len(workers) >= 2, workers
         proc.kill()
+        killed = time.monotonic()
         proc.wait(timeout=10)
-        assert wait_for(lambda: not any(alive(pid) for pid in workers), 3), \
+        assert wait_for(lambda: not any(alive(pid) for pid in workers),
+                        3 - (time.monotonic() - killed)), \
             "a worker outlived its trainer by 3 s"
     finally:
         os.killpg(proc.pid, signal.SIGKILL)    # the whole group, should anything be left
