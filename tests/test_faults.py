@@ -78,10 +78,18 @@ def stepping(step):
             in_iteration_1.append(1)              # the first step of iteration 1's rollouts
             if mode == "sigint":
                 os.kill(os.getpid(), signal.SIGINT)
+            if mode == "sigint-in-a-finalizer":   # the Ctrl-C lands while an object is freed
+                Dying()
             if mode == "oom":                     # 2 GiB, beyond the limit set below
                 np.empty(2**28)
         return step(*a, **kw)
     return wrapped_step
+
+
+class Dying:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        sum(range(100))                           # its handler runs here
 
 
 for cls in (highway.Highway, highway.HighwayBatch):
@@ -265,10 +273,13 @@ def catch(function, *args):
     return None
 
 
+@pytest.mark.parametrize("mode", ["sigint", "sigint-in-a-finalizer"])
 def test_ctrl_c_in_iteration_1_prints_a_resume_that_finishes_the_same_run(driver, reference,
-                                                                          tmp_path):
+                                                                          tmp_path, mode):
+    # Also when it comes while a finalizer runs (pymunk frees its spaces in one), where an
+    # exception raised is printed and dropped: the run must stop all the same.
     folder = tmp_path / "run"
-    r = drive(driver("sigint", 0, tmp_path / "log", "--iters", ITERS, "--workers", 1,
+    r = drive(driver(mode, 0, tmp_path / "log", "--iters", ITERS, "--workers", 1,
                      "--out", folder, *TINY))
     assert r.returncode == 130, r.stderr
     assert "Traceback" not in r.stderr and iteration(folder) == 0
