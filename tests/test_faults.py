@@ -11,7 +11,6 @@ Exit codes: 0 done, 1 the file system or training failed, 2 a bad argument or fi
 """
 
 import concurrent.futures
-import fcntl
 import os
 import shlex
 import shutil
@@ -220,8 +219,9 @@ def resume_command(output):
 def test_a_run_killed_after_any_write_resumes_to_the_same_numbers(driver, reference, tmp_path):
     # Killed (no cleanup) right after its k-th write for every k, or inside a checkpoint's
     # write (its temporary file filled, not yet in place): `--resume DIR` ends bit for bit as
-    # the run never killed. Killed before the first checkpoint exists, the folder holds no
-    # checkpoint: --resume refuses it in one line and changes nothing.
+    # the run never killed. Killed before the first checkpoint exists (state.npz is the first
+    # write), there is nothing to resume: --resume refuses in one line and changes nothing;
+    # `--out DIR` takes the folder again if it is empty, else (a temporary file left) refuses.
     log, whole = tmp_path / "writes", tmp_path / "whole"
     r = drive(driver("count", 0, log, "--iters", ITERS, "--workers", 1, "--out", whole, *TINY))
     assert r.returncode == 0, r.stderr
@@ -247,10 +247,12 @@ def test_a_run_killed_after_any_write_resumes_to_the_same_numbers(driver, refere
             assert not (folder / "state.npz").exists()
             one_line(resumed, 2, "state.npz")
             assert entries(folder) == before
-            if mode == "crash":                # an empty folder: --out takes it, same run
-                assert before == {}
-                r = ailrs("--iters", ITERS, "--workers", 1, "--out", folder, *TINY)
-                assert r.returncode == 0, r.stderr
+            r = ailrs("--iters", ITERS, "--workers", 1, "--out", folder, *TINY)
+            if mode == "tear":                 # its temporary file: not a new folder
+                one_line(r, 2, folder)
+                assert entries(folder) == before
+            else:                              # an empty folder: --out takes it, same run
+                assert before == {} and r.returncode == 0, r.stderr
                 assert_same_run(folder, reference)
             return
         assert resumed.returncode == 0, resumed.stderr[-2000:]
@@ -383,11 +385,6 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
         first.kill()
         first.communicate()
     # Its writer dead, the folder is free at once: nothing stale is left to judge.
-    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    finally:
-        os.close(fd)
     r = ailrs("--resume", folder, "--iters", iteration(folder) + 1)
     assert r.returncode == 0, r.stderr
 
