@@ -1288,16 +1288,13 @@ def _raise_terminated(signum, frame):
     raise Terminated(signum)
 
 
-# What a command line handles like SIGTERM (SIGHUP does not exist on Windows).
-_TERMINATING = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP")
-                     if hasattr(signal, name))
-
-
 def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
     the file system: Ctrl-C exits 130, SIGTERM 143, SIGHUP 129, each with one line; an OSError
     exits 1 with one line naming the path; so does a pymunk this file cannot run on. Printing
-    never fails on an output encoding without θ or ± (they print as "?")."""
+    never fails on an output encoding without θ or ± (they print as "?"). A stop raised while
+    a finalizer ran (pymunk frees its spaces in one), which Python would print and drop, is
+    raised again 1 ms later, outside it (`sys.unraisablehook`, then SIGALRM)."""
     for stream in (sys.stdout, sys.stderr):   # any output encoding: "?" for what it lacks
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="replace")
@@ -1305,7 +1302,22 @@ def run_command_line(prog, main, argv=None):
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)
         return 1
-    previous = {signum: signal.signal(signum, _raise_terminated) for signum in _TERMINATING}
+    dropped = []
+
+    def redeliver(unraisable):
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            return hook(unraisable)
+        dropped.append(unraisable.exc_value)
+        signal.setitimer(signal.ITIMER_REAL, 0.001)
+
+    def raise_dropped(signum, frame):
+        if dropped:
+            raise dropped.pop()
+
+    previous = {signum: signal.signal(signum, _raise_terminated)
+                for signum in (signal.SIGTERM, signal.SIGHUP)}
+    previous[signal.SIGALRM] = signal.signal(signal.SIGALRM, raise_dropped)
+    hook, sys.unraisablehook = sys.unraisablehook, redeliver
     try:
         return main(argv)
     except Terminated as stop:
@@ -1319,6 +1331,8 @@ def run_command_line(prog, main, argv=None):
         print(f"{prog}: error: {describe_os_error(error)}", file=sys.stderr)
         return 1
     finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        sys.unraisablehook = hook
         for signum, handler in previous.items():
             signal.signal(signum, handler)
 
