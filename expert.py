@@ -949,5 +949,39 @@ def main(argv=None):
     return 0
 
 
+# TEMP-CONTRACT (h1): replaced by h2's expert.py at merge
+_replace_atomically = write_atomic
+
+
+def write_atomic(path, write, *, exclusive=False):
+    """The contract's write_atomic: exclusive=True refuses any existing path (O_EXCL)."""
+    if not exclusive:
+        return _replace_atomically(path, write)
+    os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _O_NOFOLLOW))
+    try:
+        _replace_atomically(path, write)
+    except BaseException:
+        _unlink_if_there(path)
+        raise
+
+
+def read_npz(path):
+    """The contract's read_npz: every array of a regular .npz file; any problem one ValueError."""
+    path = os.fspath(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK)
+    except OSError as error:
+        raise ValueError(f"{path}: cannot be read ({error.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError(f"{path}: not a regular file")
+        try:
+            with np.load(f, allow_pickle=False) as data:
+                return {key: data[key] for key in data.files}
+        except Exception as error:
+            raise ValueError(f"{path}: not a readable .npz file ({type(error).__name__}: "
+                             f"{error})") from None
+
+
 if __name__ == "__main__":
     raise SystemExit(run_command_line("expert.py", main))
