@@ -129,15 +129,33 @@ def test_mismatched_demonstrations(tmp_path):
     assert r.returncode == 2 and "env in use" in r.stderr
 
 
-def test_corrupt_policy_file(tiny_run, tmp_path):
+def test_a_damaged_checkpoint_is_one_line_and_changes_nothing(tiny_run, tmp_path):
     folder, _ = tiny_run
-    broken = tmp_path / "broken"
-    broken.mkdir()
-    for name in ("config.json", "demos.npz"):
-        (broken / name).write_bytes((folder / name).read_bytes())
-    (broken / "policy.npz").write_bytes((folder / "policy.npz").read_bytes()[:100])
-    r = here("--eval", str(broken))
-    assert r.returncode == 2 and "not a valid policy file" in r.stderr
+    raw = (folder / "state.npz").read_bytes()
+    with np.load(folder / "state.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    cases = {"truncated": None, "no theta": dict(arrays), "nan theta": dict(arrays),
+             "other highway": dict(arrays)}
+    del cases["no theta"]["theta"]
+    cases["nan theta"]["theta"] = np.full_like(arrays["theta"], np.nan)
+    settings = json.loads(arrays["settings"].tobytes())
+    cases["other highway"]["settings"] = np.frombuffer(
+        json.dumps(dict(settings, n_rays=9)).encode(), dtype=np.uint8)
+    for case, content in cases.items():
+        broken = tmp_path / case.replace(" ", "-")
+        broken.mkdir()
+        if content is None:
+            (broken / "state.npz").write_bytes(raw[:len(raw) // 2])
+        else:
+            np.savez(broken / "state.npz", **content)
+        before = (broken / "state.npz").read_bytes()
+        for mode in ("--eval", "--resume", "--watch"):
+            r = here(mode, str(broken))
+            assert r.returncode == 2 and r.stderr.count("\n") == 1, (case, mode, r.stderr)
+            assert "state.npz" in r.stderr and ("not a valid AILRS checkpoint" in r.stderr
+                                                or "not a readable .npz" in r.stderr), r.stderr
+        assert sorted(p.name for p in broken.iterdir()) == ["state.npz"]
+        assert (broken / "state.npz").read_bytes() == before
 
 
 def test_a_used_run_folder_is_not_overwritten(tiny_run):
