@@ -972,9 +972,10 @@ def read_npz(path):
         fd = os.open(path, os.O_RDONLY | _O_NONBLOCK)
     except OSError as error:
         raise ValueError(f"{path}: cannot be read ({error.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ValueError(f"{path}: not a regular file")
     with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise ValueError(f"{path}: not a regular file")
         try:
             with np.load(f, allow_pickle=False) as data:
                 return {key: data[key] for key in data.files}

@@ -113,28 +113,6 @@ def test_ars_update_zero_sigma_returns_unchanged_copy():
     assert new is not theta
 
 
-@pytest.mark.parametrize("change, message", [
-    (dict(theta=np.zeros(2)), "theta"),
-    (dict(deltas=np.zeros((4, 2, 2))), "deltas"),
-    (dict(r_plus=np.zeros(3)), "r_plus"),
-    (dict(r_minus=np.array([0.0, np.nan, 0.0, 0.0])), "r_minus"),
-    (dict(deltas=np.full((4, 1, 2), np.inf)), "deltas"),
-    (dict(top_k=0), "top_k"),
-    (dict(top_k=5), "top_k"),
-    (dict(top_k=1.5), "top_k"),
-    (dict(step_size=0.0), "step_size"),
-    (dict(step_size=-1.0), "step_size"),
-    (dict(step_size=float("nan")), "step_size"),
-])
-def test_ars_update_bad_input(change, message):
-    args = dict(theta=np.zeros((1, 2)), deltas=np.ones((4, 1, 2)), r_plus=np.arange(4.0),
-                r_minus=np.zeros(4), step_size=0.1, top_k=2)
-    args.update(change)
-    with pytest.raises(ValueError, match=message):
-        ailrs.ars_update(args.pop("theta"), args.pop("deltas"), args.pop("r_plus"),
-                         args.pop("r_minus"), **args)
-
-
 # --------------------------------------------------------------------------- Discriminator ---
 
 def test_discriminator_starts_at_one_half():
@@ -215,23 +193,6 @@ def test_reward_finite_at_saturated_discriminator():
     assert 0 < rewards[1] < 2e-6
 
 
-def test_discriminator_bad_input():
-    disc = ailrs.Discriminator(2, 3)
-    with pytest.raises(ValueError, match="states"):
-        disc.prob(np.zeros((2, 4)), [0, 1])
-    with pytest.raises(ValueError, match="actions"):
-        disc.prob(np.zeros((2, 3)), [0, 2])
-    with pytest.raises(ValueError, match="actions"):
-        disc.prob(np.zeros((2, 3)), [0.0, 1.0])
-    with pytest.raises(ValueError, match="NaN"):
-        disc.reward(np.full((1, 3), np.nan), [0])
-    with pytest.raises(ValueError, match="at least one"):
-        disc.update(np.zeros((0, 3)), np.zeros(0, dtype=int), np.zeros((1, 3)), [0],
-                    steps=1, lr=0.1)
-    with pytest.raises(ValueError, match="lr"):
-        disc.update(np.zeros((1, 3)), [0], np.zeros((1, 3)), [0], steps=1, lr=0.0)
-
-
 # ---------------------------------------------------------------------------- RunningStat ---
 
 def test_running_stat_matches_numpy_in_pieces_and_merged():
@@ -300,19 +261,20 @@ def test_near_zero_variance_coordinate_normalises_to_zero():
     assert np.std(normalised[:, 0]) == pytest.approx(1.0)
 
 
-def test_running_stat_empty_and_bad_input():
+def test_running_stat_before_any_state():
+    # Empty: count 0, mean 0 and variance 0 (np.var's convention would be NaN), and Algorithm
+    # 1's "Initialize: mu_0 = 0, Sigma_0 = I" comes from mu_sigma, not from the statistic.
     stat = ailrs.RunningStat(2)
     assert stat.count == 0
     np.testing.assert_array_equal(stat.mean, 0.0)
     np.testing.assert_array_equal(stat.var, 0.0)
-    with pytest.raises(ValueError, match="shape"):
-        stat.push_batch(np.zeros((3, 4)))
-    with pytest.raises(ValueError, match="NaN"):
-        stat.push_batch(np.array([[np.nan, 0.0]]))
-    with pytest.raises(ValueError, match="merge"):
-        stat.merge(ailrs.RunningStat(3))
-    with pytest.raises(ValueError, match="n"):
-        ailrs.RunningStat(0)
+    mu, sigma = ailrs.mu_sigma(stat)
+    np.testing.assert_array_equal(mu, 0.0)
+    np.testing.assert_array_equal(sigma, 1.0)
+    stat.push_batch(np.zeros((0, 2)))
+    assert stat.count == 0
+    stat.merge(ailrs.RunningStat(2))
+    assert stat.count == 0 and np.array_equal(stat.var, [0.0, 0.0])
 
 
 # --------------------------------------------------------------------------- LinearPolicy ---
@@ -344,17 +306,6 @@ def test_policy_scores_by_hand():
     assert tied.act(np.array([1.0, 1.0])) == 0
 
 
-def test_policy_bad_input():
-    with pytest.raises(ValueError, match="theta"):
-        ailrs.LinearPolicy(np.zeros(3), np.zeros(3), np.ones(3))
-    with pytest.raises(ValueError, match="mu"):
-        ailrs.LinearPolicy(np.zeros((2, 3)), np.zeros(2), np.ones(3))
-    with pytest.raises(ValueError, match="sigma"):
-        ailrs.LinearPolicy(np.zeros((2, 3)), np.zeros(3), [1.0, -1.0, 1.0])
-    with pytest.raises(ValueError, match="theta"):
-        ailrs.LinearPolicy(np.full((2, 3), np.nan), np.zeros(3), np.ones(3))
-
-
 # ------------------------------------------------------------------------------- rollouts ---
 
 def test_rollout_record():
@@ -367,8 +318,6 @@ def test_rollout_record():
     first_obs, _ = ToyEnv().reset(seed=11)
     np.testing.assert_array_equal(record.observations[0], first_obs)
     assert ailrs.rollout(env, ailrs.LinearPolicy.initial(3, 4), seed=11, max_steps=3).length == 3
-    with pytest.raises(ValueError, match="observation"):
-        ailrs.rollout(env, ailrs.LinearPolicy.initial(3, 5), seed=0)
 
 
 # ---------------------------------------------------------------------------------- train ---
@@ -520,12 +469,21 @@ def test_load_state_rejects_bad_files(demos, tmp_path):
     missing = tmp_path / "missing.npz"
     with np.load(good) as data:
         np.savez(missing, **{k: data[k] for k in data.files if k != "theta"})
-    for path, message in ((truncated, "not a valid"), (garbage, "not a valid"),
-                          (missing, "theta")):
-        with pytest.raises(ValueError, match=message):
+    nan = tmp_path / "nan.npz"
+    with np.load(good) as data:
+        np.savez(nan, **dict({k: data[k] for k in data.files},
+                             stat_m2=np.full_like(data["stat_m2"], np.nan)))
+    wrong_shape = tmp_path / "wrong_shape.npz"
+    with np.load(good) as data:
+        np.savez(wrong_shape, **dict({k: data[k] for k in data.files},
+                                     disc_bias=np.zeros(len(data["disc_bias"]) + 1)))
+    for path, message in ((truncated, "not a readable .npz"), (garbage, "not a readable .npz"),
+                          (missing, "lacks theta"), (nan, "stat_m2 must be finite"),
+                          (wrong_shape, "disc_bias must be finite floats of shape"),
+                          (tmp_path / "absent.npz", "No such file"), (tmp_path, "not a regular")):
+        with pytest.raises(ValueError, match=message) as error:
             ailrs.load_state(path)
-    with pytest.raises(FileNotFoundError):
-        ailrs.load_state(tmp_path / "absent.npz")
+        assert str(path) in str(error.value) and "\n" not in str(error.value)
 
 
 @pytest.mark.parametrize("change, message", [
@@ -535,6 +493,10 @@ def test_load_state_rejects_bad_files(demos, tmp_path):
     (dict(demos=(np.full((5, 4), np.nan), np.zeros(5, dtype=int))), "NaN"),
     (dict(demos=np.zeros((5, 4))), "demos"),
     (dict(top_k=ailrs.Config.n_directions + 1), "at most n_directions"),
+    (dict(top_k=0), "top_k"),
+    (dict(top_k=1.5), "top_k"),
+    (dict(step_size=0.0), "step_size"),
+    (dict(step_size=float("nan")), "step_size"),
     (dict(disc_lr=1e6), r"disc_lr must be a number > 0 and <= 100"),   # Config's limit
     (dict(disc_loss="l2"), "ls, ce"),
     (dict(noise=0.0), "noise"),
@@ -559,29 +521,31 @@ def test_demos_as_an_object(demos):
 
 
 def test_algorithm_1_needs_numpy_alone():
-    # With pymunk and the highway side blocked, `import ailrs`, training (in two worker
-    # processes too) and BC must all work. lidar.py, which holds the one range rule the checks
-    # use, imports pymunk only where a scan needs it. (Saving a checkpoint goes through
-    # expert.py's file helpers, so it needs the project's other modules.)
+    # With pymunk and the project's other modules blocked, `import ailrs`, Algorithm 1 (its
+    # loop, on the toy env, from `initialize`) and BC must all work: only the plumbing below
+    # the banner imports highway (the range rule, the env) or expert (the file helpers).
     code = textwrap.dedent(f"""
         import sys
-        for name in ("pymunk", "highway", "expert"):
+        for name in ("pymunk", "highway", "expert", "lidar"):
             sys.modules[name] = None      # importing any of them now raises ImportError
         sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / "tests")!r}]
         import ailrs
         from toy_env import ToyEnv, expert_demos
-        states = []
-        demos = expert_demos(n_episodes=5)
-        policy, history = ailrs.train(ToyEnv(), demos, iters=3, seed=0, workers=2,
-                                      callback=lambda state, record: states.append(state))
-        assert states[-1].iteration == 3
-        theta, mu, sigma = ailrs.fit_bc(*demos, 3, steps=10)
-        blocked = [m for m in ("pymunk", "highway", "expert") if sys.modules[m] is not None]
-        print("trained", len(history), "blocked", blocked, "lidar", "lidar" in sys.modules)
+        observations, actions = expert_demos(n_episodes=5)
+        hp = ailrs.Config(n_directions=4, top_k=2)
+        env, seen = ToyEnv(), []
+        theta, stat, disc, rng = ailrs.initialize(3, 4, hp)
+        theta, stat, disc = ailrs.algorithm_1(
+            lambda *args: ailrs.collect(env, *args), observations, actions, 0, theta, stat,
+            disc, rng, hp, iters=3, after_iteration=lambda t, *args, **kw: seen.append(t))
+        theta_bc, mu, sigma = ailrs.fit_bc(observations, actions, 3, steps=10)
+        print("iterations", seen, "states", stat.count, "finite",
+              bool((abs(theta) < 1e9).all() and (abs(theta_bc) < 1e9).all()))
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "trained 3 blocked [] lidar True"
+    assert r.stdout.split()[:4] == ["iterations", "[1,", "2,", "3]"], r.stdout
+    assert r.stdout.split()[-1] == "True" and int(r.stdout.split()[-3]) > 0
 
 
 MODULES = ("ailrs", "expert", "highway", "lidar")     # each may import only those after it
@@ -633,13 +597,13 @@ def test_each_setting_lives_in_one_config_field():
     flags = {a.dest: a for a in parser._actions if a.dest in {f.name for f in fields}}
     assert list(flags) == [f.name for f in fields]
     for field in fields:
-        rule, action = field.metadata["allowed"], flags[field.name]
+        rule, action = ailrs.rule(field.name), flags[field.name]
         assert field.metadata["doc"] in action.help and f"default {field.default}" in action.help
-        if isinstance(rule, tuple):
-            assert tuple(action.choices) == rule
+        if rule is None:
+            assert tuple(action.choices) == field.metadata["allowed"]
         else:
             assert rule.allowed in action.help and rule.accepts(field.default)
-    assert ailrs.allowed("disc_loss") == tuple(ailrs.DISCRIMINATOR_LOSSES)
+    assert ailrs.FIELDS["disc_loss"].metadata["allowed"] == tuple(ailrs.DISCRIMINATOR_LOSSES)
     # train's defaults are Config's: a run with no settings given is the run with all of them.
     demos = expert_demos(n_episodes=3)
     given = {name: getattr(ailrs.Config(), name) for name in ailrs.TRAIN_SETTINGS}

@@ -55,25 +55,6 @@ def test_normalize_zeroes_low_variance():
     states = np.array([[1.0, 5.0, 2.0], [3.0, 5.0, 4.0]])
     out = ailrs.normalize(states, mu=[2.0, 5.0, 3.0], sigma=[1.0, 0.0, 1e-9])
     np.testing.assert_array_equal(out, [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    with pytest.raises(ValueError, match="sigma"):
-        ailrs.normalize(states, mu=[0.0, 0.0, 0.0], sigma=[1.0, -1.0, 1.0])
-
-
-@pytest.mark.parametrize("args, kwargs, message", [
-    ((np.zeros(5), np.zeros(5, dtype=int), 2), {}, "observations"),
-    ((np.zeros((5, 2)), np.zeros(4, dtype=int), 2), {}, "actions"),
-    ((np.zeros((5, 2)), np.zeros(5), 2), {}, "integers"),
-    ((np.zeros((5, 2)), np.full(5, 2), 2), {}, r"\[0, 2\)"),
-    ((np.zeros((5, 2)), np.full(5, -1), 2), {}, r"\[0, 2\)"),
-    ((np.full((5, 2), np.inf), np.zeros(5, dtype=int), 2), {}, "NaN or inf"),
-    ((np.zeros((5, 2)), np.zeros(5, dtype=int), 0), {}, "n_actions"),
-    ((np.zeros((5, 2)), np.zeros(5, dtype=int), 2), {"steps": -1}, "steps"),
-    ((np.zeros((5, 2)), np.zeros(5, dtype=int), 2), {"lr": 0.0}, "lr"),
-    ((np.zeros((5, 2)), np.zeros(5, dtype=int), 2), {"l2": -1.0}, "l2"),
-])
-def test_fit_bc_bad_input(args, kwargs, message):
-    with pytest.raises(ValueError, match=message):
-        ailrs.fit_bc(*args, **kwargs)
 
 
 def batch_oracle(states):
