@@ -545,10 +545,9 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
 # ===== end of Algorithm 1. Below: the plumbing (train, workers, checkpoint), the experiment ===
 # =============================================================================================
 #
-# Nothing below changes a number Algorithm 1 computes. `train` checks its arguments once, where
-# they enter, resumes from a TrainState, runs the rollouts in worker processes and hands the
-# loop above its `collect` and `after_iteration`. Then the checkpoint (one .npz, one loader),
-# the experiment on the highway, the run folder and the command line.
+# Nothing below changes a number Algorithm 1 computes. `train` checks its arguments where they
+# enter, resumes from a TrainState, runs the rollouts in worker processes and hands the loop its
+# `collect` and `after_iteration`. Then the checkpoint, the experiment, the run folder, the CLI.
 
 import contextlib      # noqa: E402  (the plumbing's imports live with the plumbing)
 import functools       # noqa: E402
@@ -563,8 +562,8 @@ FIELDS = {field.name: field for field in dataclasses.fields(Config)}
 
 
 def rule(name):
-    """The range rule (`highway.number_in`) of the numeric setting `name`, made from its Config
-    field's plain data; None for a setting of words."""
+    """The `highway.number_in` rule of the numeric setting `name`, made from its Config field's
+    plain data; None for a setting of words."""
     allowed = FIELDS[name].metadata["allowed"]
     if isinstance(allowed[0], str):
         return None
@@ -596,36 +595,30 @@ def train_settings(config):
 
 
 def kept_settings(config, max_steps=None):
-    """What a TrainState keeps of its run's settings, which a resume must repeat."""
+    """What a TrainState keeps of its settings, which a resume must repeat."""
     return dict(train_settings(config), max_steps=max_steps)
 
 
 def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=None,
           oracle=None, **settings):
-    """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`; returns
-    (policy, history): LinearPolicy(theta_T, mu_T, Sigma_T) and one dict per iteration run
-    (resumed ones included; see `_IterationRecorder`). The result depends only on the
-    arguments, not on `workers`, given that env.reset(seed=s) fixes an episode.
+    """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`: returns
+    (LinearPolicy(theta_T, mu_T, Sigma_T), history, one dict per iteration, resumed ones
+    included). The result depends on the arguments alone, not on `workers`, given that
+    env.reset(seed=s) fixes an episode. Every argument is checked here, once (ValueError;
+    TypeError for an unknown setting): Algorithm 1's functions assume valid input.
 
-    Every argument is checked here, once, before anything runs (ValueError; TypeError for an
-    unknown setting): Algorithm 1's functions assume valid input.
-        env: an env with gymnasium's API and a discrete action space, or a zero-argument
-            maker of one; its own reward is recorded (env_return_mean), never trained on.
-        demos: (observations (T, n), actions (T,)), or an object with .observations, .actions.
-        iters: the iteration t to reach (a resumed run starts at state.iteration).
-        settings: the train=True fields of `Config` by keyword (N, K, alpha, nu, D's, the seed).
-        workers: processes for the rollouts (`Workers`; 1: this one). An env with `batch_of`
-            steps each process's share in lockstep (`collect_batched`), bit-identically.
-        max_steps: cap on a training rollout's length (None: the env ends its episodes).
-        callback: callback(state, record) after each iteration: a TrainState snapshot that
-            training never changes (`save_state` checkpoints it) and the history record, to
-            which it may add numeric keys (the experiment's learning curve).
-        state: a TrainState (`load_state`) to continue, of a run with the same settings.
-        oracle: None (AILRS) or a DIAGNOSTIC, not imitation: states (m, n) -> the expert's int
-            actions (m,); a step's reward is then 1 where the policy acted as the expert, else
-            0: the best any discriminator could give. D is still trained, but unused.
-    A worker's exception, WorkerDied (a dead worker) and FloatingPointError (diverged) come out
-    here; so does a KeyboardInterrupt, once the workers are stopped.
+    env: an env with gymnasium's API and discrete actions, or a zero-argument maker of one (its
+    reward is recorded, env_return_mean, never trained on). demos: (observations (T, n),
+    actions (T,)), or an object with .observations, .actions. iters: the iteration to reach.
+    settings: the train=True fields of `Config` (N, K, alpha, nu, D's, the seed). workers:
+    processes for the rollouts (`Workers`). max_steps: cap on a training rollout's length.
+    callback(state, record): after each iteration, a TrainState snapshot (`save_state`
+    checkpoints it) and the history record, to which it may add numbers. state: a TrainState
+    to continue (`load_state`), of the same settings. oracle: None (AILRS) or a DIAGNOSTIC, not
+    imitation: states (m, n) -> the expert's int actions (m,), and a step's reward is 1 where
+    the policy acted as the expert, else 0 (the best any D could give; D is trained, unused).
+    A worker's exception, WorkerDied and FloatingPointError (diverged) come out here, as does a
+    KeyboardInterrupt, once the workers are stopped.
     """
     from highway import number_in
     unknown = sorted(set(settings) - set(TRAIN_SETTINGS))
@@ -671,28 +664,22 @@ def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=
 
 
 def check_demos(demos, n_actions, n_features):
-    """Demonstrations checked as they enter: a pair (observations, actions) or an object with
-    .observations and .actions, returned as float64 (T, n_features), T >= 1, finite, and int64
-    actions (T,) in [0, n_actions); else a ValueError."""
-    if isinstance(demos, (tuple, list)) and len(demos) == 2:
-        observations, actions = map(np.asarray, demos)
-    elif hasattr(demos, "observations") and hasattr(demos, "actions"):
-        observations, actions = np.asarray(demos.observations), np.asarray(demos.actions)
-    else:
-        raise ValueError("demos must be a pair (observations, actions) or an object with "
-                         ".observations and .actions")
+    """Demonstrations as they enter: a pair (observations, actions) or an object with
+    .observations and .actions; returned as finite float64 (T >= 1, n_features) and int64
+    actions (T,) in [0, n_actions), else a ValueError."""
+    pair = demos if isinstance(demos, (tuple, list)) and len(demos) == 2 else \
+        (getattr(demos, "observations", None), getattr(demos, "actions", None))
+    observations, actions = map(np.asarray, pair)
     if observations.dtype.kind not in "biuf" or observations.ndim != 2 or \
             observations.shape[0] < 1 or observations.shape[1] != n_features:
-        raise ValueError(f"demo observations must be real numbers of shape (T >= 1, "
+        raise ValueError(f"demos must be (observations, actions) of real observations (T >= 1, "
                          f"{n_features}); got {observations.dtype} of shape {observations.shape}")
     if not np.all(np.isfinite(observations)):
         raise ValueError("demo observations contain NaN or inf")
-    if actions.dtype.kind not in "iu" or actions.shape != observations.shape[:1]:
-        raise ValueError(f"demo actions must be integers of shape ({len(observations)},), one "
-                         f"per state; got {actions.dtype} of shape {actions.shape}")
-    if actions.min() < 0 or actions.max() >= n_actions:
-        raise ValueError(f"demo actions must lie in [0, {n_actions}); got values from "
-                         f"{actions.min()} to {actions.max()}")
+    if actions.dtype.kind not in "iu" or actions.shape != observations.shape[:1] or \
+            actions.min() < 0 or actions.max() >= n_actions:
+        raise ValueError(f"demo actions must be ({len(observations)},) integers, one a state, in "
+                         f"[0, {n_actions}); got {actions.dtype} of shape {actions.shape}")
     return observations.astype(np.float64), actions.astype(np.int64)
 
 
@@ -710,11 +697,8 @@ def _resolve_env(env):
 def _env_sizes(env):
     """(p, n): the number of discrete actions and the size of a flattened observation."""
     from highway import number_in
-    space = getattr(env, "action_space", None)
-    try:
-        n_features = int(np.prod(env.observation_space.shape, dtype=np.int64))
-    except (AttributeError, TypeError, ValueError):
-        n_features = 0
+    space, shape = getattr(env, "action_space", None), getattr(env.observation_space, "shape", ())
+    n_features = int(np.prod(shape, dtype=np.int64)) if isinstance(shape, tuple) else 0
     if not (number_in(int, 1).accepts(getattr(space, "n", None)) and n_features >= 1
             and getattr(space, "start", 0) == 0):
         raise ValueError("env must have a discrete action_space (.n >= 1 actions from 0) and "
@@ -726,8 +710,7 @@ def _resumed(state, config, shape, iters):
     """(t, theta, stat, disc, rng, history) to continue from a TrainState, which is not changed."""
     if not isinstance(state, TrainState):
         raise ValueError(f"state must be a TrainState or None; got {type(state).__name__}")
-    differing = sorted(k for k in set(config) | set(state.config)
-                       if config.get(k) != state.config.get(k))
+    differing = sorted(k for k in {*config, *state.config} if config.get(k) != state.config.get(k))
     if differing:
         raise ValueError(f"state comes from a run with other settings: {differing} differ")
     if np.shape(state.theta) != shape or state.iteration > iters:
@@ -740,8 +723,8 @@ def _resumed(state, config, shape, iters):
 
 
 def _info_means(rollouts):
-    """Mean over rollouts of each numeric entry of their last info dict (e.g. the highway's
-    speed and counters), for progress reports; non-numeric entries are left out."""
+    """Mean over rollouts of each finite number in their last info dict (the highway's speed,
+    its counters), for progress reports."""
     keys = [k for k, v in rollouts[0].last_info.items()
             if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
     return {k: float(np.mean([float(r.last_info.get(k, np.nan)) for r in rollouts]))
@@ -767,14 +750,12 @@ class _IterationRecorder:
             "iteration": t - 1,
             "d_expert": float(np.mean(disc.prob(expert_hat, self.demo_actions))),
             "d_policy": float(np.mean(disc.prob(policy_hat, policy_actions))),
-            "reward_mean": float(np.mean(returns)),
-            "reward_max": float(np.max(returns)),
+            "reward_mean": float(np.mean(returns)), "reward_max": float(np.max(returns)),
             "disc_loss": float(disc_loss),
             "sigma_r": float(sigma_of_kept(r_plus, r_minus, keep)),
             "episode_length_mean": float(np.mean([r.length for r in rollouts])),
             "env_return_mean": float(np.mean([r.env_return for r in rollouts])),
-            "info_mean": _info_means(rollouts),
-            "states_seen": int(stat.count),
+            "info_mean": _info_means(rollouts), "states_seen": int(stat.count),
             "theta_norm": float(np.linalg.norm(theta)),
             "seconds": time.perf_counter() - self.started,
         }
@@ -795,7 +776,7 @@ BATCH_EPISODES_MAX = 64
 def collect_batched(env, batches, thetas, mu, sigma, seeds, max_steps=None):
     """`collect`, in batches of up to BATCH_EPISODES_MAX episodes (`rollout_batch`) where the
     env has ``batch_of(size)`` (looked up on ``env.unwrapped`` too, past gymnasium's wrappers),
-    else by `collect`; the same Rollouts, bit for bit. `batches` keeps the batches by size."""
+    else by `collect`: the same Rollouts, bit for bit. `batches` keeps the batches by size."""
     batch_of = getattr(getattr(env, "unwrapped", env), "batch_of", None)
     if not callable(batch_of) or not thetas:
         return collect(env, thetas, mu, sigma, seeds, max_steps)
@@ -845,7 +826,6 @@ class WorkerDied(RuntimeError):
 # What the workers ignore: the trainer alone handles them (a terminal's Ctrl-C goes to all).
 STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
                      if hasattr(signal, name))
-STOP_JOIN_SECONDS = 1.0     # how long stopping waits for an idle worker to end before SIGKILL
 
 
 class Workers:
@@ -894,25 +874,19 @@ class Workers:
                                                       for i in self.busy])
             for i in sorted(self.busy):
                 if self.pipes[i] in ready or self.processes[i].sentinel in ready:
-                    kind, value = self._receive(i)
+                    try:
+                        kind, value = self.pipes[i].recv()    # EOFError: it died first
+                    except (EOFError, OSError):
+                        self._died(i)
+                    self.busy.discard(i)
                     if kind == "error":
                         raise value
                     rollouts[i::count] = [Rollout(*fields) for fields in value]
         return rollouts
 
-    def _receive(self, i):
-        try:
-            if self.pipes[i].poll():
-                reply = self.pipes[i].recv()
-                self.busy.discard(i)
-                return reply
-        except (EOFError, OSError):
-            pass
-        self._died(i)
-
     def _died(self, i):
         process = self.processes[i]
-        process.join(STOP_JOIN_SECONDS)
+        process.join(1.0)
         code = process.exitcode
         how = ("is still running but closed its pipe" if code is None else
                f"was killed by signal {-code} ({signal.Signals(-code).name})" if code < 0 else
@@ -922,17 +896,17 @@ class Workers:
 
     def stop(self):
         """Close the pipes (an idle worker ends at EOF), SIGKILL the workers still busy with a
-        share nobody will read, and any still there after STOP_JOIN_SECONDS."""
+        share nobody will read, and any still there after a second."""
         for pipe in self.pipes:
             pipe.close()
         for i in self.busy:
             self.processes[i].kill()
-        deadline = time.monotonic() + STOP_JOIN_SECONDS
+        deadline = time.monotonic() + 1.0
         for process in self.processes:
             process.join(max(0.0, deadline - time.monotonic()))
             if process.is_alive():
                 process.kill()
-                process.join(STOP_JOIN_SECONDS)
+                process.join(1.0)
 
 
 def _worker_main(env, pipe, parent_ends):
@@ -1003,8 +977,8 @@ def _json_array(value):
 
 def save_state(path, state):
     """Write a TrainState to one .npz by `expert.write_atomic` (the old file or the whole new
-    one, whatever happens meanwhile): plain arrays, the generator's state, the history and the
-    settings as JSON text in uint8 arrays, so that loading needs no pickle."""
+    one, whatever happens meanwhile): plain arrays, and JSON text in uint8 arrays for the
+    generator's state, the history and the settings, so that loading needs no pickle."""
     arrays = dict(iteration=np.int64(state.iteration), theta=state.theta,
                   stat_count=np.int64(state.stat.count), stat_mean=state.stat.mean,
                   stat_m2=state.stat.m2, disc_weights=state.disc.weights,
@@ -1018,79 +992,79 @@ def save_state(path, state):
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
-STATE_KEYS = ("iteration", "theta", "stat_count", "stat_mean", "stat_m2", "disc_weights",
-              "disc_bias", "rng_state", "history", "config")
-RUN_KEYS = ("settings", "demo_observations", "demo_actions", "demo_lengths")
+# A checkpoint's arrays: their kind (f: finite floats, i: whole numbers, t: JSON text) and
+# dimensions; a run folder's has RUN_KEYS too. How their sizes fit together: `_state_from`.
+STATE_KEYS = dict(iteration="i0", theta="f2", stat_count="i0", stat_mean="f1", stat_m2="f1",
+                  disc_weights="f2", disc_bias="f1", rng_state="t1", history="t1", config="t1")
+RUN_KEYS = dict(settings="t1", demo_observations="f2", demo_actions="i1", demo_lengths="i1")
 
 
 def load_state(path, given=None):
     """The TrainState `save_state` wrote to `path`, read by `expert.read_npz` (no pickle; a
-    regular file) and checked whole: the keys, dtypes and shapes, finite numbers, every setting
-    in its Config range (`given` settings replace the checkpoint's first: --resume's --iters
-    and --workers), demonstrations that fit theta; else a ValueError of one line naming it."""
+    regular file) and checked whole: keys, dtypes, shapes that fit, finite numbers, every
+    setting in its Config range (after `given` replaces some: --resume's --iters, --workers),
+    demonstrations that fit theta. Anything else: a ValueError of one line naming the file."""
     from expert import read_npz
     arrays = read_npz(path)
     try:
+        keys = dict(STATE_KEYS, **(RUN_KEYS if "settings" in arrays else {}))
+        missing = [key for key in keys if key not in arrays]
+        _need(not missing, f"it lacks {', '.join(missing)}")
+        for key, (kind, ndim) in keys.items():
+            a = arrays[key]
+            _need(a.ndim == int(ndim) and (a.dtype == np.uint8 if kind == "t" else
+                                           a.dtype.kind in {"i": "iu", "f": "f"}[kind])
+                  and (kind != "f" or np.all(np.isfinite(a))),
+                  f"{key} must be {dict(f='finite floats', i='whole numbers', t='JSON text')[kind]}"
+                  f" of {ndim} dimension(s)")
         return _state_from(arrays, given or {})
     except (KeyError, TypeError, ValueError, OverflowError) as error:
         raise ValueError(f"{path}: not a valid AILRS checkpoint ({error})") from None
 
 
+def _need(ok, what):
+    if not ok:
+        raise ValueError(what)
+
+
 def _state_from(a, given):
-    def need(ok, what):
-        if not ok:
-            raise ValueError(what)
-
-    def real(key, shape):
-        need(a[key].dtype.kind == "f" and a[key].shape == shape and np.all(np.isfinite(a[key])),
-             f"{key} must be finite floats of shape {shape}")
-        return a[key].astype(np.float64)
-
-    def whole(key):
-        need(a[key].dtype.kind in "iu" and a[key].shape == () and a[key] >= 0,
-             f"{key} must be a whole number >= 0")
-        return int(a[key])
-
-    missing = [key for key in STATE_KEYS + (RUN_KEYS if "settings" in a else ()) if key not in a]
-    need(not missing, f"it lacks {', '.join(missing)}")
-    for key in ("rng_state", "history", "config", "settings"):
-        if key in a:
-            need(a[key].dtype == np.uint8 and a[key].ndim == 1, f"{key} must be JSON text")
-    rng_state, history, config, settings = (json.loads(a[key].tobytes()) if key in a else None
-                                            for key in ("rng_state", "history", "config",
-                                                        "settings"))
-    need(a["theta"].ndim == 2 and min(a["theta"].shape) >= 1, "theta must be a matrix (p, n)")
-    (p, n), iteration = a["theta"].shape, whole("iteration")
-    theta, stat = real("theta", (p, n)), RunningStat(n)
-    stat.count, stat.mean, stat.m2 = whole("stat_count"), real("stat_mean", (n,)), \
-        real("stat_m2", (n,))
-    need(np.all(stat.m2 >= 0), "stat_m2 must be >= 0")
-    need(isinstance(config, dict) and set(config) == {*TRAIN_SETTINGS, "max_steps"} and
-         (config["max_steps"] is None or rule("iters").accepts(config["max_steps"])),
-         "config must hold train's settings and max_steps (None or a whole number >= 1)")
-    hp = check_settings(Config(**{k: config[k] for k in TRAIN_SETTINGS}),
-                        name=lambda field: f"config {field}")
-    disc = Discriminator(p, n, l2=hp.disc_l2, loss=hp.disc_loss)
-    disc.weights, disc.bias = real("disc_weights", (p, n)), real("disc_bias", (p,))
-    need(isinstance(history, list) and len(history) == iteration and
-         all(isinstance(r, dict) and r.get("iteration") == t for t, r in enumerate(history)),
-         "history must hold one record per completed iteration")
-    np.random.Generator(np.random.PCG64()).bit_generator.state = rng_state   # a usable state
+    """A TrainState from a checkpoint's arrays of the right kinds (see `load_state`)."""
+    text = {key: json.loads(a[key].tobytes()) for key in ("rng_state", "history", "config",
+                                                          "settings") if key in a}
+    theta, iteration, count = a["theta"].astype(np.float64), int(a["iteration"]), \
+        int(a["stat_count"])
+    (p, n), config, history = theta.shape, text["config"], text["history"]
+    _need(min(p, n, iteration + 1, count + 1) >= 1 and np.all(a["stat_m2"] >= 0)
+          and a["stat_mean"].shape == a["stat_m2"].shape == (n,)
+          and a["disc_weights"].shape == (p, n) and a["disc_bias"].shape == (p,),
+          "theta (p, n), the statistic of n coordinates (count, m2 >= 0) and D must fit")
+    _need(isinstance(config, dict) and set(config) == {*TRAIN_SETTINGS, "max_steps"} and
+          (config["max_steps"] is None or rule("iters").accepts(config["max_steps"])),
+          "config must hold train's settings and max_steps (None or a whole number >= 1)")
+    hp = check_settings(Config(**{k: config[k] for k in TRAIN_SETTINGS}), lambda f: f"config {f}")
+    _need(isinstance(history, list) and len(history) == iteration and
+          all(isinstance(r, dict) and r.get("iteration") == t for t, r in enumerate(history)),
+          "history must hold one record per completed iteration")
+    np.random.Generator(np.random.PCG64()).bit_generator.state = text["rng_state"]   # usable?
+    stat, disc = RunningStat(n), Discriminator(p, n, l2=hp.disc_l2, loss=hp.disc_loss)
+    stat.count, stat.mean, stat.m2 = count, *(a[k].astype(np.float64) for k in ("stat_mean",
+                                                                                  "stat_m2"))
+    disc.weights, disc.bias = (a[k].astype(np.float64) for k in ("disc_weights", "disc_bias"))
     run = None
-    if settings is not None:
-        need(isinstance(settings, dict) and set(settings) == set(FIELDS),
-             "settings must hold every setting of the run")
-        run_config = check_config(Config(**dict(settings, **given)),
-                                  name=lambda field: f"settings {field}")
+    if "settings" in text:
+        _need(isinstance(text["settings"], dict) and set(text["settings"]) == set(FIELDS),
+              "settings must hold every setting of the run")
+        run_config = check_config(Config(**dict(text["settings"], **given)),
+                                  lambda f: f"settings {f}")
         env = make_highway(run_config)
-        need((p, n) == (env.action_space.n, env.observation_space.shape[0]),
-             f"theta {(p, n)} does not fit the run's highway")
+        _need((p, n) == (env.action_space.n, env.observation_space.shape[0]),
+              f"theta {(p, n)} does not fit the run's highway")
         observations, actions = check_demos((a["demo_observations"], a["demo_actions"]), p, n)
-        lengths = a["demo_lengths"]
-        need(lengths.dtype.kind in "iu" and lengths.ndim == 1 and np.all(lengths >= 1)
-             and lengths.sum() == len(actions), "demo_lengths must be >= 1 and sum to T")
-        run = (run_config, observations, actions, lengths.astype(np.int64))
-    return TrainState(iteration, theta, stat, disc, rng_state, history, config, run)
+        lengths = a["demo_lengths"].astype(np.int64)
+        _need(np.all(lengths >= 1) and lengths.sum() == len(actions),
+              "demo_lengths must be >= 1 and sum to the demonstrations' pairs")
+        run = (run_config, observations, actions, lengths)
+    return TrainState(iteration, theta, stat, disc, text["rng_state"], history, config, run)
 
 
 # =============================================================================================
@@ -1411,12 +1385,11 @@ def _progress_line(record, iters, elapsed, first):
 # The run folder: state.npz, the run's one truth and the one file read back; the rest for people
 # ---------------------------------------------------------------------------------------------
 #
-# A run folder holds state.npz, the checkpoint: every setting, theta, mu and Sigma's statistic,
-# D, the generator's state, the history and the demonstrations. A resume, --eval and --watch
-# read it alone (`load_state`). demos.npz, config.json, progress.csv, policy.npz, results.json
-# and the figures are written for people and never read. Every file is written by
-# `expert.write_atomic` (a temporary file renamed over the old one: a file is always whole),
-# by the one process that holds the folder's flock (`run_folder`).
+# state.npz holds every setting, theta, the statistic, D, the generator, the history and the
+# demonstrations: a resume, --eval and --watch read it alone (`load_state`). demos.npz,
+# config.json, progress.csv, policy.npz, results.json and the figures are for people, never
+# read. Every file is written by `expert.write_atomic` (whole, or the old one), by the one
+# process that holds the folder's flock (`run_folder`).
 
 RESUME_MAY_CHANGE = ("iters", "workers")   # a resume trains longer or on more cores, no more
 
@@ -1424,7 +1397,7 @@ RESUME_MAY_CHANGE = ("iters", "workers")   # a resume trains longer or on more c
 @contextlib.contextmanager
 def run_folder(folder, *, new=False):
     """Hold `folder` as its one writer for the block: an exclusive flock on the folder's own
-    descriptor, which the kernel releases when this process ends (nothing stale to judge). A
+    descriptor, released by the kernel when this process ends (nothing stale to judge). A
     `new` run's folder is made (with its parents) if absent, and must be empty."""
     import errno
     import fcntl
@@ -1435,7 +1408,8 @@ def run_folder(folder, *, new=False):
     try:
         fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
     except (FileNotFoundError, NotADirectoryError) as error:
-        raise ValueError(f"{folder}: {'no such' if isinstance(error, FileNotFoundError) else 'a file, not a'} run folder") from None
+        raise ValueError(f"{folder}: {'no such' if isinstance(error, FileNotFoundError) else 'a file, not a'}"
+                         " run folder") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -1444,9 +1418,9 @@ def run_folder(folder, *, new=False):
                                   folder) from None
         names = os.listdir(fd) if new else []
         if names:
-            hint = f"; continue its run with: {_advice(folder)}" if "state.npz" in names else ""
             raise ValueError(f"--out {folder} is not empty (a new run takes a new or empty "
-                             f"folder){hint}")
+                             "folder)" + (f"; continue its run with: {_advice(folder)}"
+                                          if "state.npz" in names else ""))
         yield
     finally:
         os.close(fd)
@@ -1455,36 +1429,33 @@ def run_folder(folder, *, new=False):
 def _advice(folder, mode="--resume"):
     """The command line that continues (or, mode "--eval", evaluates) the run in `folder`."""
     import shlex
-    folder = os.fspath(folder)
     folder = os.path.join(".", folder) if folder.startswith("-") else folder
     return f"python {shlex.quote(sys.argv[0])} {mode} {shlex.quote(folder)}"
 
 
 def _write(folder, name, data):
-    """folder/name, written whole (`expert.write_atomic`); data: bytes, text, or a writer."""
+    """folder/name, written whole (`expert.write_atomic`); data: text, or a writer of a file."""
     from expert import write_atomic
-    if isinstance(data, str):
-        data = data.encode("utf-8")
-    write_atomic(os.path.join(folder, name), data if callable(data) else lambda f: f.write(data))
+    write_atomic(os.path.join(folder, name),
+                 data if callable(data) else lambda f: f.write(data.encode("utf-8")))
 
 
 def load_run(folder, given=None):
-    """A run folder's checkpoint (`load_state`), with `given` settings replacing its own."""
+    """A run folder's checkpoint (`load_state`), with the `given` settings replacing its own."""
     state = load_state(os.path.join(folder, "state.npz"), given)
     if state.run is None:
-        raise ValueError(f"{folder}: state.npz is a training state, not a run folder's")
+        raise ValueError(f"{folder}: its state.npz is a TrainState, not a run folder's")
     return state
 
 
 def new_run(given, out, demos_path):
-    """`python ailrs.py`: a new run in a new or empty folder. The settings and the given
-    demonstrations are checked before the folder is made; the checkpoint of iteration 0 is the
-    first file written, after the demonstrations are recorded."""
+    """`python ailrs.py`: a new run. The settings and any --demos are checked before the folder
+    is made; the checkpoint of iteration 0 is the first file written, once the
+    demonstrations are recorded."""
+    from expert import load
     config = check_config(Config(**given))
-    demos = None
-    if demos_path is not None:
-        from expert import load
-        demos = load(demos_path, env=make_highway(config))
+    demos = None if demos_path is None else load(demos_path, env=make_highway(config))
+    if demos is not None:   # --demo-episodes is for recording: the given episodes count
         config = check_config(dataclasses.replace(config, demo_episodes=len(demos.lengths)))
     folder = out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.seed}")
     with run_folder(folder, new=True):
@@ -1507,63 +1478,32 @@ def new_run(given, out, demos_path):
 
 
 def resume(folder, given):
-    """--resume DIR: continue the run in DIR from its checkpoint, with --iters and --workers
-    as given."""
+    """--resume DIR: continue DIR's run from its checkpoint (--iters, --workers as given)."""
     changed = sorted(set(given) - set(RESUME_MAY_CHANGE))
     if changed:
         raise ValueError(f"--resume keeps the run's settings; it may change --iters and "
                          f"--workers, not {', '.join(changed)}")
     with run_folder(folder):
         state = load_run(folder, given)
-        if state.iteration > state.run[0].iters:
+        config, _, actions, lengths = state.run
+        if state.iteration > config.iters:
             raise ValueError(f"{folder} is at iteration {state.iteration}, past --iters "
-                             f"{state.run[0].iters}")
-        print(f"run folder {folder}\ndemonstrations: {len(state.run[3])} episodes, "
-              f"{len(state.run[2])} pairs\nresuming at iteration {state.iteration} of "
-              f"{state.run[0].iters}")
+                             f"{config.iters}")
+        print(f"run folder {folder}\ndemonstrations: {len(lengths)} episodes, {len(actions)} "
+              f"pairs\nresuming at iteration {state.iteration} of {config.iters}")
         return experiment(folder, state)
 
 
 def experiment(folder, state, demos=None):
-    """Train from the run's checkpoint `state` to its iters, then fit BC and evaluate; a new
-    run (`demos`, the expert.Demonstrations) writes its files for people first. Returns 0. A
-    Ctrl-C or SIGTERM prints how to continue, then propagates (exit 130 / 143)."""
-    config = state.run[0]
-    try:
-        if demos is not None:
-            from expert import save
-            save(os.path.join(folder, "demos.npz"), demos)
-            _write(folder, "progress.csv", _progress_text([]))
-        _write(folder, "config.json", json.dumps(dataclasses.asdict(config), indent=2) + "\n")
-        state = run_training(folder, state)
-    except KeyboardInterrupt:
-        print(f"\nstopped; the last checkpoint is {os.path.join(folder, 'state.npz')}; continue "
-              f"with: {_advice(folder)}", flush=True)
-        raise
-    except (WorkerDied, FloatingPointError, MemoryError) as error:
-        what = f"out of memory ({error})" if isinstance(error, MemoryError) else error
-        raise RuntimeError(f"training stopped: {what}; the last checkpoint stays in {folder}; "
-                           f"continue with: {_advice(folder)}") from None
-    policy = state.policy()
-    _write(folder, "policy.npz", lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
-                                                    sigma=policy.sigma))
-    try:
-        run_evaluation(folder, state)
-    except KeyboardInterrupt:
-        print(f"\nstopped during the evaluation; evaluate with: {_advice(folder, '--eval')}",
-              flush=True)
-        raise
-    return 0
-
-
-def run_training(folder, state):
-    """Train AILRS from `state` with a checkpoint (state.npz, then progress.csv) and a printed
-    line per iteration; returns the last checkpoint's TrainState."""
-    from expert import Expert
+    """Train from the run's checkpoint `state` to its iters, with a checkpoint (state.npz, then
+    progress.csv) and a printed line per iteration, then fit BC and evaluate. A new run
+    (`demos`, its expert.Demonstrations) first writes its files for people. A Ctrl-C or
+    SIGTERM prints how to continue, then goes on up (exit 130 / 143)."""
+    from expert import Expert, save
     config = state.run[0]
     env = make_highway(config)
-    expert = Expert.for_env(env)
-    first, started, last = state.iteration, time.perf_counter(), [state]
+    expert, first, started, last = Expert.for_env(env), state.iteration, time.perf_counter(), \
+        [state]
 
     def checkpoint(snapshot, record):
         t = snapshot.iteration
@@ -1576,15 +1516,37 @@ def run_training(folder, state):
         print(_progress_line(record, config.iters, time.perf_counter() - started, first),
               flush=True)
 
-    train(highway_maker(config), state.run[1:3], iters=config.iters,
-          workers=config.workers or os.cpu_count() or 1, callback=checkpoint, state=state,
-          oracle=oracle_for(config, expert), **train_settings(config))
-    return last[0]
+    try:
+        if demos is not None:
+            save(os.path.join(folder, "demos.npz"), demos)
+            _write(folder, "progress.csv", _progress_text([]))
+        _write(folder, "config.json", json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+        train(highway_maker(config), state.run[1:3], iters=config.iters,
+              workers=config.workers or os.cpu_count() or 1, callback=checkpoint, state=state,
+              oracle=oracle_for(config, expert), **train_settings(config))
+    except KeyboardInterrupt:
+        print(f"\nstopped; the last checkpoint is {os.path.join(folder, 'state.npz')}; continue "
+              f"with: {_advice(folder)}", flush=True)
+        raise
+    except (WorkerDied, FloatingPointError, MemoryError) as error:
+        what = f"out of memory ({error})" if isinstance(error, MemoryError) else error
+        raise RuntimeError(f"training stopped: {what}; the last checkpoint stays in {folder}; "
+                           f"continue with: {_advice(folder)}") from None
+    policy = last[0].policy()
+    _write(folder, "policy.npz", lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
+                                                    sigma=policy.sigma))
+    try:
+        run_evaluation(folder, last[0])
+    except KeyboardInterrupt:
+        print(f"\nstopped during the evaluation; evaluate with: {_advice(folder, '--eval')}",
+              flush=True)
+        raise
+    return 0
 
 
 def run_evaluation(folder, state):
     """Fit BC on the run's demonstrations, evaluate Expert, AILRS (the checkpoint's theta) and
-    BC, print and write the comparison (results.json, the figures)."""
+    BC on held-out episodes, print and write the comparison (results.json, the figures)."""
     from expert import Expert
     config, observations, actions, _ = state.run
     env = make_highway(config)
@@ -1592,11 +1554,8 @@ def run_evaluation(folder, state):
     bc_policy = LinearPolicy(*fit_bc(observations, actions, env.action_space.n,
                                      steps=config.bc_steps))
     started = time.perf_counter()
-    per_policy = {
-        "expert": evaluate(env, expert, expert, config.eval_episodes),
-        "ailrs": evaluate(env, state.policy(), expert, config.eval_episodes),
-        "bc": evaluate(env, bc_policy, expert, config.eval_episodes),
-    }
+    per_policy = {name: evaluate(env, policy, expert, config.eval_episodes) for name, policy in
+                  (("expert", expert), ("ailrs", state.policy()), ("bc", bc_policy))}
     results = {"iteration": state.iteration, "iters": config.iters,
                "finished": state.iteration >= config.iters,
                "eval_episodes": config.eval_episodes, "policies": summarize_results(per_policy)}
@@ -1623,18 +1582,17 @@ def watch(folder, fps):
     """--watch DIR: the checkpoint's policy drives one held-out episode in the terminal."""
     from highway import play
     state = load_run(folder)
-    play(make_highway(state.run[0], render_mode="ansi"), state.policy().act, seed=EVAL_SEED_BASE,
-         fps=fps, label="ailrs")
+    play(make_highway(state.run[0], render_mode="ansi"), state.policy().act,
+         seed=EVAL_SEED_BASE, fps=fps, label="ailrs")
     return 0
 
 
 # ---------------------------------------------------------------------------------------------
-# The command line
+# The command line: its arguments checked where they enter, one line and exit 2 if bad
 # ---------------------------------------------------------------------------------------------
 
 def _path(text):
-    """An argparse type for a path: any text but an empty one (an unset $RUN, say), which would
-    otherwise mean "no path" and start a default training."""
+    """An argparse type for a path: any text but an empty one (an unset $RUN, say)."""
     import argparse
     if not text:
         raise argparse.ArgumentTypeError("an empty path; give a file or folder name")
@@ -1646,41 +1604,35 @@ def _parser():
     parser = OneLineParser(prog="ailrs.py", description="AILRS (Shin & Kim 2019) on the highway: "
                            "demonstrations, training, BC baseline, the paper's comparison.")
     for field in dataclasses.fields(Config):
-        numeric, words = rule(field.name), field.metadata["allowed"]
+        numeric = rule(field.name)
         parser.add_argument("--" + field.name.replace("_", "-"), type=numeric or str,
-                            choices=None if numeric else words, default=None,
-                            metavar=field.name.upper(),
-                            help=f"{field.metadata['doc']} (default {field.default}"
-                            + (f"; {numeric.allowed}" if numeric else "") + ")")
-    parser.add_argument("--demos", metavar="PATH", type=_path,
-                        help="reuse these demonstrations (.npz)")
-    parser.add_argument("--out", metavar="DIR", type=_path,
-                        help="run folder, new or empty (default runs/<time>-seed<seed>)")
-    parser.add_argument("--resume", metavar="DIR", type=_path, help="continue the run in DIR")
-    parser.add_argument("--eval", metavar="DIR", type=_path,
-                        help="re-evaluate the saved policy in DIR")
-    parser.add_argument("--watch", metavar="DIR", type=_path,
-                        help="watch the saved policy in DIR drive")
-    parser.add_argument("--fps", type=frames_per_second, default=None,
-                        help="frames a second for --watch (default 8; 0: no pause; else 0.1 to "
-                        "1000)")
+                            choices=None if numeric else field.metadata["allowed"],
+                            metavar=field.name.upper(), help=f"{field.metadata['doc']} (default "
+                            f"{field.default}" + (f"; {numeric.allowed})" if numeric else ")"))
+    for flag, metavar, text in (("--demos", "PATH", "reuse these demonstrations (.npz)"),
+                                ("--out", "DIR", "run folder, new or empty (default "
+                                                 "runs/<time>-seed<seed>)"),
+                                ("--resume", "DIR", "continue the run in DIR"),
+                                ("--eval", "DIR", "re-evaluate the saved policy in DIR"),
+                                ("--watch", "DIR", "watch the saved policy in DIR drive")):
+        parser.add_argument(flag, metavar=metavar, type=_path, help=text)
+    parser.add_argument("--fps", type=frames_per_second, help="frames a second for --watch "
+                        "(default 8; 0: no pause; else 0.1 to 1000)")
     return parser
 
 
 def _main(argv):
     parser = _parser()
     args = parser.parse_args(argv)
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
-             if getattr(args, f.name) is not None}
+    given = {f: getattr(args, f) for f in FIELDS if getattr(args, f) is not None}
     modes = [m for m in ("resume", "eval", "watch") if getattr(args, m) is not None]
     try:
         if len(modes) > 1:
             raise ValueError(f"use one of --resume, --eval, --watch, not {len(modes)}")
         mode = modes[0] if modes else None
-        if mode in ("eval", "watch") and (given or args.out is not None
-                                          or args.demos is not None):
+        if mode in ("eval", "watch") and (given or args.out or args.demos):
             raise ValueError(f"--{mode} uses the run's own settings; give no others")
-        if mode == "resume" and (args.out is not None or args.demos is not None):
+        if mode == "resume" and (args.out or args.demos):
             raise ValueError("--resume continues the run in its own folder, on its own "
                              "demonstrations; give no --out or --demos")
         if args.fps is not None and mode != "watch":
@@ -1689,9 +1641,7 @@ def _main(argv):
             return watch(args.watch, 8.0 if args.fps is None else args.fps)
         if mode == "eval":
             return evaluate_run(args.eval)
-        if mode == "resume":
-            return resume(args.resume, given)
-        return new_run(given, args.out, args.demos)
+        return resume(args.resume, given) if mode else new_run(given, args.out, args.demos)
     except ValueError as error:
         parser.exit(2, f"ailrs.py: error: {error}\n")
     except RuntimeError as error:   # training could not go on (see experiment)

@@ -478,8 +478,8 @@ def test_load_state_rejects_bad_files(demos, tmp_path):
         np.savez(wrong_shape, **dict({k: data[k] for k in data.files},
                                      disc_bias=np.zeros(len(data["disc_bias"]) + 1)))
     for path, message in ((truncated, "not a readable .npz"), (garbage, "not a readable .npz"),
-                          (missing, "lacks theta"), (nan, "stat_m2 must be finite"),
-                          (wrong_shape, "disc_bias must be finite floats of shape"),
+                          (missing, "lacks theta"), (nan, "stat_m2 must be finite floats"),
+                          (wrong_shape, "D must fit"),
                           (tmp_path / "absent.npz", "No such file"), (tmp_path, "not a regular")):
         with pytest.raises(ValueError, match=message) as error:
             ailrs.load_state(path)
