@@ -544,10 +544,8 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
 # =============================================================================================
 # ===== end of Algorithm 1. Below: the plumbing (train, workers, checkpoint), the experiment ===
 # =============================================================================================
-#
 # Nothing below changes a number Algorithm 1 computes. `train` checks its arguments where they
-# enter, resumes from a TrainState, runs the rollouts in worker processes and hands the loop its
-# `collect` and `after_iteration`. Then the checkpoint, the experiment, the run folder, the CLI.
+# enter, resumes from a TrainState and runs the rollouts in worker processes.
 
 import contextlib      # noqa: E402  (the plumbing's imports live with the plumbing)
 import functools       # noqa: E402
@@ -602,23 +600,21 @@ def kept_settings(config, max_steps=None):
 def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=None,
           oracle=None, **settings):
     """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`: returns
-    (LinearPolicy(theta_T, mu_T, Sigma_T), history, one dict per iteration, resumed ones
-    included). The result depends on the arguments alone, not on `workers`, given that
-    env.reset(seed=s) fixes an episode. Every argument is checked here, once (ValueError;
-    TypeError for an unknown setting): Algorithm 1's functions assume valid input.
+    (LinearPolicy(theta_T, mu_T, Sigma_T), history: a dict per iteration, resumed ones too),
+    which depend on the arguments alone (not on `workers`) if env.reset(seed=s) fixes an
+    episode. Every argument is checked here, once: Algorithm 1's functions assume valid input.
 
     env: an env with gymnasium's API and discrete actions, or a zero-argument maker of one (its
-    reward is recorded, env_return_mean, never trained on). demos: (observations (T, n),
-    actions (T,)), or an object with .observations, .actions. iters: the iteration to reach.
-    settings: the train=True fields of `Config` (N, K, alpha, nu, D's, the seed). workers:
+    reward is recorded, never trained on). demos: (observations (T, n), actions (T,)), or an
+    object with .observations, .actions. settings: the train=True fields of `Config`. workers:
     processes for the rollouts (`Workers`). max_steps: cap on a training rollout's length.
-    callback(state, record): after each iteration, a TrainState snapshot (`save_state`
-    checkpoints it) and the history record, to which it may add numbers. state: a TrainState
-    to continue (`load_state`), of the same settings. oracle: None (AILRS) or a DIAGNOSTIC, not
-    imitation: states (m, n) -> the expert's int actions (m,), and a step's reward is 1 where
-    the policy acted as the expert, else 0 (the best any D could give; D is trained, unused).
-    A worker's exception, WorkerDied and FloatingPointError (diverged) come out here, as does a
-    KeyboardInterrupt, once the workers are stopped.
+    callback(state, record) after each iteration: a TrainState snapshot (`save_state` saves
+    it) and the history record, to which it may add numbers. state: a TrainState to continue,
+    of the same settings. oracle: None (AILRS) or a DIAGNOSTIC, not imitation: states (m, n)
+    -> the expert's int actions (m,); a step's reward is then 1 where the policy acted as the
+    expert, else 0 (the best any D could give; D is trained, unused). Raises ValueError
+    (TypeError for an unknown setting), a worker's exception, WorkerDied, FloatingPointError
+    (diverged); a KeyboardInterrupt comes out once the workers are stopped.
     """
     from highway import number_in
     unknown = sorted(set(settings) - set(TRAIN_SETTINGS))
@@ -664,9 +660,9 @@ def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=
 
 
 def check_demos(demos, n_actions, n_features):
-    """Demonstrations as they enter: a pair (observations, actions) or an object with
-    .observations and .actions; returned as finite float64 (T >= 1, n_features) and int64
-    actions (T,) in [0, n_actions), else a ValueError."""
+    """Demonstrations as they enter (a pair (observations, actions) or an object with
+    .observations and .actions): finite float64 (T >= 1, n_features) and int64 actions (T,)
+    in [0, n_actions), else a ValueError."""
     pair = demos if isinstance(demos, (tuple, list)) and len(demos) == 2 else \
         (getattr(demos, "observations", None), getattr(demos, "actions", None))
     observations, actions = map(np.asarray, pair)
@@ -697,7 +693,8 @@ def _resolve_env(env):
 def _env_sizes(env):
     """(p, n): the number of discrete actions and the size of a flattened observation."""
     from highway import number_in
-    space, shape = getattr(env, "action_space", None), getattr(env.observation_space, "shape", ())
+    space = getattr(env, "action_space", None)
+    shape = getattr(getattr(env, "observation_space", None), "shape", None)
     n_features = int(np.prod(shape, dtype=np.int64)) if isinstance(shape, tuple) else 0
     if not (number_in(int, 1).accepts(getattr(space, "n", None)) and n_features >= 1
             and getattr(space, "start", 0) == 0):
@@ -722,15 +719,6 @@ def _resumed(state, config, shape, iters):
             state.disc.copy(), rng, list(state.history))
 
 
-def _info_means(rollouts):
-    """Mean over rollouts of each finite number in their last info dict (the highway's speed,
-    its counters), for progress reports."""
-    keys = [k for k, v in rollouts[0].last_info.items()
-            if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
-    return {k: float(np.mean([float(r.last_info.get(k, np.nan)) for r in rollouts]))
-            for k in keys}
-
-
 class _IterationRecorder:
     """`after_iteration` for `algorithm_1`: appends the iteration's record to the history and
     hands a TrainState snapshot and the record to the user's callback."""
@@ -746,6 +734,9 @@ class _IterationRecorder:
                                      "observation of the env that is not finite?)")
         r_plus, r_minus = returns[0::2], returns[1::2]
         keep = top_directions(r_plus, r_minus, self.config["top_k"])
+        info = [r.last_info for r in rollouts]     # the means of its finite numbers (speed, ...)
+        numbers = [k for k, v in info[0].items()
+                   if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
         record = {
             "iteration": t - 1,
             "d_expert": float(np.mean(disc.prob(expert_hat, self.demo_actions))),
@@ -755,8 +746,9 @@ class _IterationRecorder:
             "sigma_r": float(sigma_of_kept(r_plus, r_minus, keep)),
             "episode_length_mean": float(np.mean([r.length for r in rollouts])),
             "env_return_mean": float(np.mean([r.env_return for r in rollouts])),
-            "info_mean": _info_means(rollouts), "states_seen": int(stat.count),
-            "theta_norm": float(np.linalg.norm(theta)),
+            "info_mean": {k: float(np.mean([float(i.get(k, np.nan)) for i in info]))
+                          for k in numbers},
+            "states_seen": int(stat.count), "theta_norm": float(np.linalg.norm(theta)),
             "seconds": time.perf_counter() - self.started,
         }
         self.history.append(record)
@@ -875,8 +867,8 @@ class Workers:
             for i in sorted(self.busy):
                 if self.pipes[i] in ready or self.processes[i].sentinel in ready:
                     try:
-                        kind, value = self.pipes[i].recv()    # EOFError: it died first
-                    except (EOFError, OSError):
+                        kind, value = self.pipes[i].recv()
+                    except (EOFError, OSError):     # it died before it answered
                         self._died(i)
                     self.busy.discard(i)
                     if kind == "error":
