@@ -272,24 +272,20 @@ def lidar_timings(rays=(16, 360), repeats=5, scans=500, seed=0):
         print(f"{n_rays:4d} rays: " + "   ".join(cells), flush=True)
 
 
-SIGNAL_MODES = ("deferred", "plain", "group-sigterm", "worker-kill", "orphan")
+SIGNAL_MODES = ("ctrl-c", "group-sigterm", "worker-kill", "orphan")
 
 
 def _signals_child(mode):
     """--signals' child: train the experiment's highway with 2 workers again and again, each
     time until it is stopped; print "go" as a run starts and "stopped" as the KeyboardInterrupt
-    (or, in mode worker-kill, ailrs.WorkerDied) comes out of train. Mode "plain" trains without
-    deferring the signals (`ailrs._stop_signals_deferred` a null context); "group-sigterm"
+    (or, in mode worker-kill, ailrs.WorkerDied) comes out of train. Mode "group-sigterm"
     handles SIGTERM as the command line does."""
-    import contextlib
     import faulthandler
     import signal
 
     import ailrs
     import highway
     from expert import Expert, record
-    if mode == "plain":
-        ailrs._stop_signals_deferred = contextlib.nullcontext
     if mode == "group-sigterm":
         signal.signal(signal.SIGTERM, highway._raise_terminated)
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung stop: where it hangs
@@ -323,7 +319,7 @@ def _running(pid):
 
 def signals(trials, mode, seed=0, patience=30.0):
     """Stop a child training with 2 workers `trials` times, each a uniform 0.05-1.0 s after a
-    run started: by a Ctrl-C (SIGINT) to the child (modes deferred and plain), a SIGTERM to its
+    run started: by a Ctrl-C (SIGINT) to the child (mode ctrl-c), a SIGTERM to its
     whole process group (group-sigterm: what `timeout`, `kill -- -PGID` or Slurm send), or a
     SIGKILL to one of its workers (worker-kill). A stop that takes longer than `patience`
     seconds counts as hung (the child is then killed and restarted). Mode orphan SIGKILLs the
@@ -385,11 +381,119 @@ def signals(trials, mode, seed=0, patience=30.0):
         os.killpg(child.pid, signal.SIGKILL)
         child.wait()
     stops = np.array(stops) if stops else np.zeros(1)
-    what = {"deferred": "Ctrl-C's", "plain": "Ctrl-C's", "group-sigterm": "group SIGTERMs",
+    what = {"ctrl-c": "Ctrl-C's", "group-sigterm": "group SIGTERMs",
             "worker-kill": "worker SIGKILLs", "orphan": "trainer SIGKILLs"}[mode]
     print(f"{mode:13s} {trials} {what}: {hung} hung (no stop within {patience:.0f} s); "
           f"stop took median {np.median(stops):.3f} s, 99th percentile "
           f"{np.percentile(stops, 99):.3f} s, max {stops.max():.3f} s", flush=True)
+
+
+def _pool_setup(seed=0):
+    """The experiment's highway maker and an iteration's 2N (theta, env seed) pairs around a
+    policy fitted by BC, with its mu and sigma."""
+    import ailrs
+    config = ailrs.Config()
+    demos = ailrs.record_demonstrations(dataclasses_replace(config, demo_episodes=3))
+    theta, mu, sigma = ailrs.fit_bc(demos.observations, demos.actions, 5, steps=200)
+    rng = np.random.default_rng(seed)
+    thetas = [theta + 0.05 * rng.standard_normal(theta.shape)
+              for _ in range(2 * config.n_directions)]
+    seeds = [int(s) for s in rng.integers(0, 2**31 - 1, len(thetas))]
+    return ailrs.highway_maker(config), thetas, mu, sigma, seeds
+
+
+def dataclasses_replace(config, **changes):
+    import dataclasses
+    return dataclasses.replace(config, **changes)
+
+
+_POOL_ENV = {}
+
+
+def _pool_init(maker):
+    _POOL_ENV["env"], _POOL_ENV["batches"] = maker(), {}
+
+
+def _pool_share(share):
+    import ailrs
+    return [(r.observations, r.actions, r.env_return, r.length, r.last_info)
+            for r in ailrs.collect_batched(_POOL_ENV["env"], _POOL_ENV["batches"], *share)]
+
+
+def _stdlib_collect(executor, count, thetas, mu, sigma, seeds):
+    import ailrs
+    shares = [(thetas[i::count], mu, sigma, seeds[i::count]) for i in range(count)]
+    rollouts = [None] * len(thetas)
+    for i, share in enumerate(executor.map(_pool_share, shares)):
+        rollouts[i::count] = [ailrs.Rollout(*fields) for fields in share]
+    return rollouts
+
+
+def _pool_child(kind):
+    """--pool's child: start a pool of 2 workers of `kind` (ours or stdlib), print their pids,
+    then collect iterations until killed."""
+    import concurrent.futures
+    import ailrs
+    maker, thetas, mu, sigma, seeds = _pool_setup()
+    if kind == "ours":
+        pool = ailrs.Workers(maker, 2)
+        pids = [p.pid for p in pool.processes]
+        run = lambda: pool.collect(thetas, mu, sigma, seeds)   # noqa: E731
+    else:
+        pool = concurrent.futures.ProcessPoolExecutor(2, initializer=_pool_init, initargs=(maker,))
+        pool.submit(int).result()
+        run = lambda: _stdlib_collect(pool, 2, thetas, mu, sigma, seeds)   # noqa: E731
+        run()
+        pids = list(pool._processes)
+    print(" ".join(map(str, pids)), flush=True)
+    while True:
+        run()
+
+
+def pool_comparison(repeats=8):
+    """Seconds an iteration's 2N rollouts take in ailrs.Workers(2) and in the stdlib's
+    ProcessPoolExecutor(2) (best of `repeats`, after a warm-up), and how many of each pool's
+    workers are still alive 3 s after their trainer is SIGKILLed in the middle of a collect."""
+    import concurrent.futures
+    import os
+    import signal
+    import subprocess
+    import ailrs
+    maker, thetas, mu, sigma, seeds = _pool_setup()
+    ours = ailrs.Workers(maker, 2)
+    stdlib = concurrent.futures.ProcessPoolExecutor(2, initializer=_pool_init, initargs=(maker,))
+    runs = {"ailrs.Workers": lambda: ours.collect(thetas, mu, sigma, seeds),
+            "ProcessPoolExecutor": lambda: _stdlib_collect(stdlib, 2, thetas, mu, sigma, seeds)}
+    try:
+        got = {name: run() for name, run in runs.items()}     # warm-up, and the rollouts
+        times = {name: [] for name in runs}
+        for _ in range(repeats):                # interleaved: a busy moment hits both alike
+            for name, run in runs.items():
+                start = time.perf_counter()
+                run()
+                times[name].append(time.perf_counter() - start)
+    finally:
+        ours.stop()
+        stdlib.shutdown(cancel_futures=True)
+    same = all(np.array_equal(a.observations, b.observations) and a.env_return == b.env_return
+               for a, b in zip(*got.values()))
+    print(f"an iteration's {len(thetas)} rollouts on 2 workers (best / median of {repeats}, "
+          f"interleaved); the same rollouts: {same}")
+    for name, seconds in times.items():
+        print(f"  {name:20s} {min(seconds):.3f} / {np.median(seconds):.3f} s")
+    for kind in ("ours", "stdlib"):
+        child = subprocess.Popen([sys.executable, __file__, "--pool-child", kind],
+                                 stdout=subprocess.PIPE, text=True)
+        pids = [int(word) for word in child.stdout.readline().split()]
+        time.sleep(0.5)                          # in the middle of a collect
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+        time.sleep(3.0)
+        alive = [pid for pid in pids if _running(pid)]
+        print(f"  {kind:6s} pool: {len(alive)} of {len(pids)} workers alive 3 s after their "
+              "trainer was SIGKILLed")
+        for pid in alive:                        # ours to clean up: they were started here
+            os.kill(pid, signal.SIGKILL)
 
 
 def vector_steps_per_second(env, steps, seed=0, repeats=3):
@@ -466,17 +570,26 @@ def main(argv=None):
                         help="the training seeds of every --sweep setting")
     parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
     parser.add_argument("--signals", type=int, metavar="TRIALS",
-                        help="stop training at random moments, TRIALS times a mode: Ctrl-C as "
-                             "ailrs handles it and without deferring it, SIGTERM to the process "
-                             "group, SIGKILL to a worker or to the trainer (slow)")
+                        help="stop training at random moments, TRIALS times a mode: Ctrl-C, "
+                             "SIGTERM to the process group, SIGKILL to a worker or to the "
+                             "trainer (slow)")
     parser.add_argument("--signals-modes", nargs="+", choices=SIGNAL_MODES,
                         default=list(SIGNAL_MODES), help="which ways --signals measures")
     parser.add_argument("--signals-child", choices=SIGNAL_MODES, help=argparse.SUPPRESS)
+    parser.add_argument("--pool", action="store_true",
+                        help="ailrs.Workers against ProcessPoolExecutor: speed, and workers "
+                             "left behind by a SIGKILLed trainer")
+    parser.add_argument("--pool-child", choices=("ours", "stdlib"), help=argparse.SUPPRESS)
     parser.add_argument("--gymnasium", action="store_true",
                         help="ailrs/Highway-v0's vector env against SyncVectorEnv (needs gymnasium)")
     args = parser.parse_args(argv)
     if args.signals_child:
         _signals_child(args.signals_child)
+    if args.pool_child:
+        _pool_child(args.pool_child)
+    if args.pool:
+        pool_comparison()
+        return 0
     if args.signals is not None:
         if args.signals < 1:
             parser.exit(2, "tests/bench.py: --signals must be >= 1\n")

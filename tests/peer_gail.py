@@ -10,8 +10,8 @@ vector env of ailrs/Highway-v0), against `ailrs.train` with the experiment's set
 2**31 for both (GAIL's from PPO's seed + b), apart from the demonstrations' and evaluation's.
 
 Both learn from the same 20 demonstration episodes, recorded here by our expert exactly as
-`python ailrs.py` records them (16 rays, 12 vehicles, 40 s; the digest printed is the one of the
-demos.npz ailrs.py trains on), and both are scored by `ailrs.evaluate` on its 20 held-out
+`python ailrs.py` records them (16 rays, 12 vehicles, 40 s; the digest printed is that of the
+state-action pairs ailrs.py trains on), and both are scored by `ailrs.evaluate` on its 20 held-out
 episodes after the same numbers of env steps. An env step is one decision step of one training
 episode, counted the same way for both: AILRS's 2N rollouts an iteration, GAIL's PPO rollouts
 (n_steps x 8 envs a round). Neither count includes the demonstrations or the evaluations. Each
@@ -337,7 +337,7 @@ def main(argv=None):
     config = ailrs.Config()
     demos = ailrs.record_demonstrations(config)   # as python ailrs.py records them
     print(f"demonstrations: {len(demos)} expert episodes, {len(demos.actions)} pairs, sha256 "
-          f"{ailrs.demos_digest(demos)[:16]}; {config.n_rays} rays, {config.vehicles} vehicles, "
+          f"{demos_sha256(demos)[:16]}; {config.n_rays} rays, {config.vehicles} vehicles, "
           f"{config.episode_seconds:g} s; scored on {config.eval_episodes} held-out episodes",
           flush=True)
     open(args.results, "w").close()
@@ -357,6 +357,15 @@ def main(argv=None):
           + ("" if not ending else "; stopped: budgets not reached are —") + ")\n")
     print(format_table(read_results(args.results), args.budgets, args.seeds))
     return ending
+
+
+
+def demos_sha256(demos):
+    """SHA-256 of demonstrations as `ailrs.train` sees them (float64 states, int64 actions)."""
+    import hashlib
+    digest = hashlib.sha256(np.ascontiguousarray(demos.observations, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(demos.actions, dtype=np.int64).tobytes())
+    return digest.hexdigest()
 
 
 if __name__ == "__main__":
