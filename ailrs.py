@@ -852,39 +852,35 @@ class Workers:
 
     def collect(self, thetas, mu, sigma, seeds, max_steps=None):
         """`collect` in the workers (each runs its share by `collect_batched`)."""
-        count = len(self.processes)
-        for i, pipe in enumerate(self.pipes):
-            self.busy.add(i)
-            try:
+        count, rollouts, failure = len(self.processes), [None] * len(thetas), None
+        try:
+            for i, pipe in enumerate(self.pipes):
+                self.busy.add(i)
                 pipe.send((thetas[i::count], mu, sigma, seeds[i::count], max_steps))
-            except OSError:               # BrokenPipeError: the worker is gone
-                self._died(i)
-        rollouts = [None] * len(thetas)
-        while self.busy:
-            ready = multiprocessing.connection.wait(
-                [self.pipes[i] for i in self.busy] + [self.processes[i].sentinel
-                                                      for i in self.busy])
-            for i in sorted(self.busy):
-                if self.pipes[i] in ready or self.processes[i].sentinel in ready:
-                    try:
-                        kind, value = self.pipes[i].recv()
-                    except (EOFError, OSError):     # it died before it answered
-                        self._died(i)
-                    self.busy.discard(i)
-                    if kind == "error":
-                        raise value
-                    rollouts[i::count] = [Rollout(*fields) for fields in value]
+            while self.busy and failure is None:
+                ready = multiprocessing.connection.wait(
+                    [self.pipes[i] for i in self.busy] + [self.processes[i].sentinel
+                                                          for i in self.busy])
+                for i in sorted(self.busy):
+                    if self.pipes[i] in ready or self.processes[i].sentinel in ready:
+                        kind, value = self.pipes[i].recv()     # EOFError: it died first
+                        self.busy.discard(i)
+                        if kind == "error":
+                            failure = value
+                            break
+                        rollouts[i::count] = [Rollout(*fields) for fields in value]
+        except (EOFError, OSError):       # a pipe without a worker at its other end
+            process = self.processes[i]
+            process.join(1.0)
+            code = process.exitcode
+            how = ("is still running but closed its pipe" if code is None else
+                   f"was killed by signal {-code} ({signal.Signals(-code).name})" if code < 0
+                   else f"exited with code {code}")
+            raise WorkerDied(f"worker {i + 1} of {count} (pid {process.pid}) {how} before it "
+                             "sent back its rollouts") from None
+        if failure is not None:
+            raise failure
         return rollouts
-
-    def _died(self, i):
-        process = self.processes[i]
-        process.join(1.0)
-        code = process.exitcode
-        how = ("is still running but closed its pipe" if code is None else
-               f"was killed by signal {-code} ({signal.Signals(-code).name})" if code < 0 else
-               f"exited with code {code}")
-        raise WorkerDied(f"worker {i + 1} of {len(self.processes)} (pid {process.pid}) {how} "
-                         "before it sent back its rollouts")
 
     def stop(self):
         """Close the pipes (an idle worker ends at EOF), SIGKILL the workers still busy with a
@@ -1060,11 +1056,9 @@ def _state_from(a, given):
 
 
 # =============================================================================================
-# The experiment: `python ailrs.py` on the highway
+# The experiment: `python ailrs.py` on the highway. Record (or reuse) the expert's demonstrations,
+# train AILRS, fit the BC baseline, evaluate Expert, AILRS and BC, print the paper's comparison.
 # =============================================================================================
-#
-# Record (or reuse) the expert's demonstrations, train AILRS, fit the BC baseline, evaluate
-# Expert, AILRS and BC on held-out episodes, and print the paper's comparison.
 
 # Env seeds. train() draws its rollouts' seeds from [0, 2**31 - 1); demonstrations, evaluation
 # and the learning curve use seeds at and above 2**31, so the sets are disjoint by construction.
@@ -1074,8 +1068,7 @@ CURVE_SEED_BASE = 2**31 + 2 * 10**6     # the learning curve's episodes (see Con
 
 
 def check_config(config, name=lambda field: "--" + field.replace("_", "-")):
-    """`config` checked as `check_settings` does, and with a highway that fits its traffic (the
-    highway raises its own ValueError); a setting is named as name(field), a flag."""
+    """`check_settings`, settings named as flags, and a highway that fits (its own ValueError)."""
     config = check_settings(config, name)
     make_highway(config)
     return config
@@ -1100,8 +1093,7 @@ def highway_maker(config):
 
 
 def record_demonstrations(config):
-    """config.demo_episodes expert episodes on the Config's highway, episode i from env seed
-    DEMO_SEED_BASE + i."""
+    """config.demo_episodes expert episodes, episode i from env seed DEMO_SEED_BASE + i."""
     from expert import Expert, record
     env = make_highway(config)
     return record(env, Expert.for_env(env), config.demo_episodes, DEMO_SEED_BASE)
@@ -1152,13 +1144,11 @@ def fit_bc(observations, actions, n_actions, *, steps=500, lr=None, l2=1e-4):
     """BC: fit the linear policy to the demonstrations (T, n) and actions (T,) in [0, n_actions)
     by softmax regression; returns (theta, mu, sigma) for `LinearPolicy`, no randomness.
 
-    mu and sigma are the states' mean and (population) variance; theta, from 0, minimises the
-    mean cross-entropy of the normalised states plus l2/2 ||theta||^2 by `steps` of full-batch
-    gradient descent. lr=None takes 1/L, L = 0.5 * the largest eigenvalue of S_hat^T S_hat / T
-    + l2, a bound on the loss's curvature, so a step never overshoots whatever the features'
-    scale; a little l2 keeps theta finite on separable data. No bias term, as `LinearPolicy`
-    has none. Assumes valid input (as `train` checks demonstrations).
-    """
+    mu and sigma are the states' mean and variance; theta, from 0, minimises the mean
+    cross-entropy plus l2/2 ||theta||^2 by `steps` of full-batch gradient descent. lr=None takes
+    1/L, L = 0.5 * the largest eigenvalue of S_hat^T S_hat / T + l2, a bound on the curvature,
+    so a step never overshoots; a little l2 keeps theta finite on separable data. No bias, as
+    `LinearPolicy` has none. Assumes valid input (as `train` checks demonstrations)."""
     observations = np.asarray(observations, dtype=np.float64)
     mu = observations.mean(axis=0)
     sigma = observations.var(axis=0)
@@ -1176,15 +1166,12 @@ def fit_bc(observations, actions, n_actions, *, steps=500, lr=None, l2=1e-4):
 
 
 def dagger(env, oracle, demos, *, rounds=8, episodes=20, bc_steps=2000, seed_base=10**6):
-    """DAgger (Ross, Gordon & Bagnell 2011) with the expert as the oracle (states (m, n) -> its
-    actions (m,)): what the linear policy class can reach on its own states. A reference for
-    the policy class, not a baseline of the paper: it asks the expert, which AILRS may not.
-
-    Round r fits BC on every pair so far (round 0: `demos` alone), runs that policy for
-    `episodes` episodes (env seeds seed_base + r * episodes + i) and adds every state it
-    visited, labelled by the oracle. Returns (the LinearPolicy of every round, the number of
-    pairs each was fitted on).
-    """
+    """DAgger (Ross, Gordon & Bagnell 2011), the expert as the oracle (states (m, n) -> its
+    actions (m,)): what the linear class can reach on its own states (it asks the expert, which
+    AILRS may not: a reference, not the paper's baseline). Round r fits BC on every pair so far
+    (round 0: `demos`), runs it for `episodes` episodes (env seeds seed_base + r * episodes +
+    i) and adds the states it visited, labelled by the oracle. Returns (each round's
+    LinearPolicy, the number of pairs each was fitted on)."""
     n_actions, n_features = _env_sizes(env)
     states, actions = check_demos(demos, n_actions, n_features)
     policies, pairs = [], []
@@ -1374,14 +1361,11 @@ def _progress_line(record, iters, elapsed, first):
 
 
 # ---------------------------------------------------------------------------------------------
-# The run folder: state.npz, the run's one truth and the one file read back; the rest for people
+# The run folder. state.npz (every setting, theta, the statistic, D, the generator, the history,
+# the demonstrations) is the one file read back: by a resume, --eval and --watch. demos.npz,
+# config.json, progress.csv, policy.npz, results.json and the figures are for people. Every file
+# is written by `expert.write_atomic` (whole, or the old one) under the folder's flock.
 # ---------------------------------------------------------------------------------------------
-#
-# state.npz holds every setting, theta, the statistic, D, the generator, the history and the
-# demonstrations: a resume, --eval and --watch read it alone (`load_state`). demos.npz,
-# config.json, progress.csv, policy.npz, results.json and the figures are for people, never
-# read. Every file is written by `expert.write_atomic` (whole, or the old one), by the one
-# process that holds the folder's flock (`run_folder`).
 
 RESUME_MAY_CHANGE = ("iters", "workers")   # a resume trains longer or on more cores, no more
 
@@ -1474,7 +1458,7 @@ def resume(folder, given):
     changed = sorted(set(given) - set(RESUME_MAY_CHANGE))
     if changed:
         raise ValueError(f"--resume keeps the run's settings; it may change --iters and "
-                         f"--workers, not {', '.join(changed)}")
+                         f"--workers, not {', '.join('--' + c.replace('_', '-') for c in changed)}")
     with run_folder(folder):
         state = load_run(folder, given)
         config, _, actions, lengths = state.run

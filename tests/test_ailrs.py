@@ -657,3 +657,22 @@ def test_the_help_runs_under_pdb():
     assert r.returncode == 0, r.stderr
     assert "usage: ailrs.py" in r.stdout and "--n-directions N_DIRECTIONS" in r.stdout
     assert "Traceback" not in r.stdout + r.stderr and "could not find" not in r.stderr
+
+
+class FailingEnv(ToyEnv):
+    """A ToyEnv whose episodes from seed 13 on fail, as a broken env would."""
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None and seed % 7 == 6:
+            raise ArithmeticError(f"episode {seed} cannot start")
+        return super().reset(seed=seed, options=options)
+
+
+def test_a_workers_exception_comes_out_of_train_and_the_workers_end(demos):
+    # The env's own exception, from a worker process as from this one; the workers are gone.
+    import multiprocessing
+    for workers in (1, 2):
+        with pytest.raises(ArithmeticError, match="cannot start"):
+            ailrs.train(FailingEnv, demos, iters=5, n_directions=8, top_k=8, seed=0,
+                        workers=workers)
+    assert multiprocessing.active_children() == []
