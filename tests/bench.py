@@ -12,6 +12,8 @@
                                                  # SIGKILL to a worker or to the trainer at random
                                                  # moments of training with 2 workers: how many
                                                  # stops hang, how long they take (slow)
+    python tests/bench.py --pool                 # ailrs.Workers against ProcessPoolExecutor, and
+                                                 # the workers a SIGKILLed trainer leaves behind
     python tests/bench.py --gymnasium            # ailrs/Highway-v0's vector env against
                                                  # gymnasium's SyncVectorEnv (and highway-env's
                                                  # highway-fast-v0 where it is installed)
@@ -57,21 +59,21 @@ for 64 rollouts an iteration. The label prints the N the loop runs.)
   MOBIL and observation. Before batching a step was mostly numpy call overhead on 13-element
   arrays; batching turns 32 of those calls into one.
 
-``python tests/bench.py --signals 60`` stops a training with 2 workers of the main job's settings
-60 times each way, at random moments 0.05-1 s into a run, and counts a stop that takes over 30 s
-as hung: a SIGTERM to the process group, a SIGKILL to one worker, a Ctrl-C, and a Ctrl-C with the
-wait for the iteration's rollouts (at most 2 s) left out ("plain"). An iteration's rollouts took
-about 2.5 s, so most stops waited the full 2 s:
+``python tests/bench.py --signals 6`` stops a training with 2 workers of the main job's settings
+6 times each way, at random moments 0.05-1 s into a run, and counts a stop that takes over 30 s
+as hung: a Ctrl-C, a SIGTERM to the process group, a SIGKILL to one worker (`ailrs.train`
+stops its workers and the exception comes out at once), and a SIGKILL to the trainer itself
+("orphan": how long its workers outlive it; each ends at its pipe's EOF, once it has finished
+the share it was computing). On the 2-core machine, shared with other jobs:
 
-    group-sigterm 60 group SIGTERMs: 0 hung (no stop within 30 s); stop took median 2.083 s, 99th percentile 2.131 s, max 2.135 s
-    worker-kill   60 worker SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.038 s, 99th percentile 0.063 s, max 0.065 s
-    deferred      60 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 2.040 s, 99th percentile 2.114 s, max 2.115 s
-    plain         60 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 0.020 s, 99th percentile 0.038 s, max 0.041 s
+    worker-kill   6 worker SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.033 s, 99th percentile 0.061 s, max 0.062 s
+    ctrl-c        6 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 0.018 s, 99th percentile 0.035 s, max 0.036 s
+    group-sigterm 6 group SIGTERMs: 0 hung (no stop within 30 s); stop took median 0.016 s, 99th percentile 0.021 s, max 0.022 s
+    orphan        6 trainer SIGKILLs: 0 hung (no stop within 30 s); stop took median 1.570 s, 99th percentile 2.008 s, max 2.017 s
 
-Mode orphan SIGKILLs the trainer itself; ``--signals 20`` in a later window (its workers gone
-within 0.032 s every time, whatever they were doing):
-
-    orphan        20 trainer SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.023 s, 99th percentile 0.032 s, max 0.032 s
+``python tests/bench.py --pool`` times an iteration's 64 rollouts in `ailrs.Workers` and in the
+stdlib's ProcessPoolExecutor, 2 workers each (interleaved; the same rollouts), then SIGKILLs a
+trainer of each in the middle of a collect: POOL_FIGURES.
 
 ``python tests/bench.py --gymnasium --steps 2000``: ailrs/Highway-v0's vector env made 1,725 and
 3,093 env steps a second at 8 and 32 envs, against gymnasium's ``SyncVectorEnv``'s 379 and 331;
