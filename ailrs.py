@@ -1383,9 +1383,10 @@ def run_folder(folder, *, new=False):
             os.mkdir(folder)
     try:
         fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
-    except (FileNotFoundError, NotADirectoryError) as error:
-        raise ValueError(f"{folder}: {'no such' if isinstance(error, FileNotFoundError) else 'a file, not a'}"
-                         " run folder") from None
+    except FileNotFoundError:
+        raise ValueError(f"{folder}: no such run folder") from None
+    except NotADirectoryError:
+        raise ValueError(f"{folder}: a file, not a run folder") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
