@@ -1427,7 +1427,7 @@ def load_run(folder, given=None):
 
 def new_run(given, out, demos_path):
     """`python ailrs.py`: a new run. The settings and any --demos are checked before the folder
-    is made; the checkpoint of iteration 0 is the first file written, once the
+    is made; the checkpoint of iteration 0 is the first file written (`experiment`), once the
     demonstrations are recorded."""
     from expert import load
     config = check_config(Config(**given))
@@ -1450,7 +1450,6 @@ def new_run(given, out, demos_path):
         state = TrainState(0, theta, stat, disc, rng.bit_generator.state, [],
                            kept_settings(config),
                            (config, demos.observations, demos.actions, demos.lengths))
-        save_state(os.path.join(folder, "state.npz"), state)
         return experiment(folder, state, demos)
 
 
@@ -1472,10 +1471,11 @@ def resume(folder, given):
 
 
 def experiment(folder, state, demos=None):
-    """Train from the run's checkpoint `state` to its iters, with a checkpoint (state.npz, then
+    """Train from the checkpoint `state` to its iters, with a checkpoint (state.npz, then
     progress.csv) and a printed line per iteration, then fit BC and evaluate. A new run
-    (`demos`, its expert.Demonstrations) first writes its files for people. A Ctrl-C or
-    SIGTERM prints how to continue, then goes on up (exit 130 / 143)."""
+    (`demos`, its expert.Demonstrations) first writes `state`, its checkpoint of iteration 0,
+    then demos.npz, config.json, progress.csv. A Ctrl-C or SIGTERM prints how to continue
+    (once there is a checkpoint), then goes on up (exit 130 / 143)."""
     from expert import Expert, save
     config = state.run[0]
     env = make_highway(config)
@@ -1495,24 +1495,26 @@ def experiment(folder, state, demos=None):
 
     try:
         if demos is not None:
+            save_state(os.path.join(folder, "state.npz"), state)
             save(os.path.join(folder, "demos.npz"), demos)
-            _write(folder, "progress.csv", _progress_text([]))
         _write(folder, "config.json", json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+        _write(folder, "progress.csv", _progress_text(state.history))
         train(highway_maker(config), state.run[1:3], iters=config.iters,
               workers=config.workers or os.cpu_count() or 1, callback=checkpoint, state=state,
               oracle=oracle_for(config, expert), **train_settings(config))
     except KeyboardInterrupt:
-        print(f"\nstopped; the last checkpoint is {os.path.join(folder, 'state.npz')}; continue "
-              f"with: {_advice(folder)}", flush=True)
+        if os.path.exists(os.path.join(folder, "state.npz")):
+            print(f"\nstopped; the last checkpoint is {os.path.join(folder, 'state.npz')}; "
+                  f"continue with: {_advice(folder)}", flush=True)
         raise
     except (WorkerDied, FloatingPointError, MemoryError) as error:
         what = f"out of memory ({error})" if isinstance(error, MemoryError) else error
         raise RuntimeError(f"training stopped: {what}; the last checkpoint stays in {folder}; "
                            f"continue with: {_advice(folder)}") from None
     policy = last[0].policy()
-    _write(folder, "policy.npz", lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
-                                                    sigma=policy.sigma))
     try:
+        _write(folder, "policy.npz", lambda f: np.savez(f, theta=policy.theta, mu=policy.mu,
+                                                        sigma=policy.sigma))
         run_evaluation(folder, last[0])
     except KeyboardInterrupt:
         print(f"\nstopped during the evaluation; evaluate with: {_advice(folder, '--eval')}",

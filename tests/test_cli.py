@@ -180,3 +180,23 @@ def test_figures_with_matplotlib(tiny_run, tmp_path):
     assert written == ["lane_changes.png", "lane_change_reward.png", "learning_curve.png"]
     for name in written:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_every_file_is_written_whole_checkpoint_first(tmp_path, monkeypatch):
+    # Every file of a run folder goes through expert.write_atomic, the checkpoint of
+    # iteration 0 first; then one checkpoint and progress.csv an iteration; the people's files.
+    import expert
+    written, original = [], expert.write_atomic
+
+    def recording(path, write, **kwargs):
+        written.append(Path(path).name)
+        return original(path, write, **kwargs)
+
+    monkeypatch.setattr(expert, "write_atomic", recording)
+    folder = tmp_path / "order"
+    r = here("--iters", "2", "--workers", "1", "--eval-every", "0", "--out", str(folder), *TINY)
+    assert r.returncode == 0, r.stderr
+    assert written[:4] == ["state.npz", "demos.npz", "config.json", "progress.csv"]
+    assert written[4:8] == ["state.npz", "progress.csv"] * 2
+    assert written[8:10] == ["policy.npz", "results.json"]
+    assert sorted(set(written)) == sorted(p.name for p in folder.iterdir())
