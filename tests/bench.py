@@ -73,7 +73,22 @@ the share it was computing). On the 2-core machine, shared with other jobs:
 
 ``python tests/bench.py --pool`` times an iteration's 64 rollouts in `ailrs.Workers` and in the
 stdlib's ProcessPoolExecutor, 2 workers each (interleaved; the same rollouts), then SIGKILLs a
-trainer of each in the middle of a collect: POOL_FIGURES.
+trainer of each in the middle of a collect. On the 2-core machine, loaded by other jobs
+(load average 4.4), so the speeds are equal within its noise:
+
+    an iteration's 64 rollouts on 2 workers (best / median of 8, interleaved); the same rollouts: True
+      ailrs.Workers        1.037 / 2.124 s
+      ProcessPoolExecutor  1.135 / 1.934 s
+      ours   pool: 0 of 2 workers alive 3 s after their trainer was SIGKILLed
+      stdlib pool: 2 of 2 workers alive 3 s after their trainer was SIGKILLed
+
+The stdlib's workers wait on a call queue whose writing end they hold themselves, so they never
+see EOF: they stay until killed by hand. BLAS threads (`python ailrs.py --iters 20 --workers 2`,
+twice each, interleaved, same load): with OPENBLAS_NUM_THREADS=1 in the environment 32.9 and
+35.5 s of CPU (wall 66.6, 55.8 s), without it 41.8 and 43.2 s (wall 54.2, 69.1 s), the code
+before this one (which set one BLAS thread in its workers alone) 43.0 s (wall 67.2 s): one BLAS
+thread saves about a fifth of the CPU, in the trainer's own BLAS calls (the discriminator's
+matrix products), not in the workers'; the wall time moved within the machine's noise.
 
 ``python tests/bench.py --gymnasium --steps 2000``: ailrs/Highway-v0's vector env made 1,725 and
 3,093 env steps a second at 8 and 32 envs, against gymnasium's ``SyncVectorEnv``'s 379 and 331;
