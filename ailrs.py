@@ -720,8 +720,7 @@ def _resumed(state, config, shape, iters):
 
 
 class _IterationRecorder:
-    """`after_iteration` for `algorithm_1`: appends the iteration's record to the history and
-    hands a TrainState snapshot and the record to the user's callback."""
+    """`after_iteration`: the iteration's record into the history, a snapshot to the callback."""
 
     def __init__(self, history, demo_actions, config, callback):
         self.history, self.demo_actions, self.config = history, demo_actions, config
@@ -784,12 +783,11 @@ def collect_batched(env, batches, thetas, mu, sigma, seeds, max_steps=None):
 
 
 def rollout_batch(batch, policies, *, seeds, max_steps=None):
-    """`rollout` of policies[b] from seeds[b] for every b, in lockstep in a batch env: one with
-    ``run_episodes(act, seeds, max_steps)`` -> (observations (B, T, n), actions (B, T),
-    rewards (B, T), infos, lengths (B,)) and ``info_of(b, info)``, as `highway.HighwayBatch`.
-    numpy's stacked matmul scores each state exactly as `LinearPolicy.act`, and a return is
-    added up as `rollout` adds it (+= in step order, not sum(), which Python 3.12 compensates),
-    so the Rollouts equal `rollout`'s, bit for bit (a test checks it)."""
+    """`rollout` of policies[b] from seeds[b] for every b, in lockstep in a batch env (with
+    ``run_episodes(act, seeds, max_steps)`` and ``info_of(b, info)``, as `highway.HighwayBatch`).
+    numpy's stacked matmul scores a state exactly as `LinearPolicy.act`, and a return is added
+    as `rollout` adds it (+= in step order, not sum(), which Python 3.12 compensates): the
+    Rollouts equal `rollout`'s, bit for bit (a test checks it)."""
     n = policies[0].n_features
     weights = np.stack([policy._weights for policy in policies])    # (B, p, n)
     offsets = np.stack([policy._offset for policy in policies])     # (B, p)
@@ -898,10 +896,9 @@ class Workers:
 
 
 def _worker_main(env, pipe, parent_ends):
-    """A worker process (see `Workers`): ignore the stop signals, close the pipe ends it
-    inherited, make its env, then answer each share (thetas, mu, sigma, seeds, max_steps) with
-    ("rollouts", [each Rollout's fields]) or ("error", the exception), until EOF. (Plain
-    fields, not Rollouts: under a profiler or runpy this file's module is not __main__.)"""
+    """A worker (see `Workers`): answer each share (thetas, mu, sigma, seeds, max_steps) with
+    ("rollouts", [each Rollout's fields]) or ("error", the exception) until EOF. (Plain fields,
+    not Rollouts: under a profiler or runpy this file's module is not __main__.)"""
     for signum in STOP_SIGNALS:
         signal.signal(signum, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
@@ -938,12 +935,10 @@ def _worker_main(env, pipe, parent_ends):
 
 @dataclasses.dataclass
 class TrainState:
-    """Everything `train` needs to continue a run bit for bit: iteration t; theta (p, n); stat,
-    the RunningStat of every training state so far; disc, D after iteration t; rng_state, the
-    generator's bit_generator.state; history, one dict per iteration; config, `train`'s
-    settings and max_steps (`kept_settings`, which a resume must repeat). In a run folder's
-    checkpoint, run = (Config, observations, actions, lengths): every setting of the run and
-    its demonstrations, so that a resume or an evaluation needs no other file."""
+    """Everything `train` needs to continue a run bit for bit: t; theta_t; the RunningStat of
+    every training state so far; D; the generator's state; one history record an iteration;
+    `train`'s settings and max_steps (`kept_settings`). A run folder's checkpoint adds run =
+    (Config, observations, actions, lengths): a resume or an evaluation needs no other file."""
     iteration: int
     theta: np.ndarray
     stat: RunningStat
@@ -980,8 +975,8 @@ def save_state(path, state):
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
-# A checkpoint's arrays: their kind (f: finite floats, i: whole numbers, t: JSON text) and
-# dimensions; a run folder's has RUN_KEYS too. How their sizes fit together: `_state_from`.
+# A checkpoint's arrays, kind (finite floats, integers, JSON text) and dimensions; `_state_from`
+# checks how their sizes fit together. A run folder's has RUN_KEYS too.
 STATE_KEYS = dict(iteration="i0", theta="f2", stat_count="i0", stat_mean="f1", stat_m2="f1",
                   disc_weights="f2", disc_bias="f1", rng_state="t1", history="t1", config="t1")
 RUN_KEYS = dict(settings="t1", demo_observations="f2", demo_actions="i1", demo_lengths="i1")
@@ -1075,15 +1070,14 @@ def check_config(config, name=lambda field: "--" + field.replace("_", "-")):
 
 
 def env_config(config):
-    """The highway keywords a Config sets."""
+    """The highway's keywords in a Config."""
     return dict(n_rays=config.n_rays, episode_seconds=config.episode_seconds,
                 vehicles=config.vehicles)
 
 
 def make_highway(config, **kwargs):
     """The experiment's highway for a Config."""
-    from highway import Highway
-    return Highway(**kwargs, **env_config(config))
+    return highway_maker(config)(**kwargs)
 
 
 def highway_maker(config):
