@@ -12,6 +12,8 @@
                                                  # SIGKILL to a worker or to the trainer at random
                                                  # moments of training with 2 workers: how many
                                                  # stops hang, how long they take (slow)
+    python tests/bench.py --pool                 # ailrs.Workers against ProcessPoolExecutor, and
+                                                 # the workers a SIGKILLed trainer leaves behind
     python tests/bench.py --gymnasium            # ailrs/Highway-v0's vector env against
                                                  # gymnasium's SyncVectorEnv (and highway-env's
                                                  # highway-fast-v0 where it is installed)
@@ -57,21 +59,36 @@ for 64 rollouts an iteration. The label prints the N the loop runs.)
   MOBIL and observation. Before batching a step was mostly numpy call overhead on 13-element
   arrays; batching turns 32 of those calls into one.
 
-``python tests/bench.py --signals 60`` stops a training with 2 workers of the main job's settings
-60 times each way, at random moments 0.05-1 s into a run, and counts a stop that takes over 30 s
-as hung: a SIGTERM to the process group, a SIGKILL to one worker, a Ctrl-C, and a Ctrl-C with the
-wait for the iteration's rollouts (at most 2 s) left out ("plain"). An iteration's rollouts took
-about 2.5 s, so most stops waited the full 2 s:
+``python tests/bench.py --signals 6`` stops a training with 2 workers of the main job's settings
+6 times each way, at random moments 0.05-1 s into a run, and counts a stop that takes over 30 s
+as hung: a Ctrl-C, a SIGTERM to the process group, a SIGKILL to one worker (`ailrs.train`
+stops its workers and the exception comes out at once), and a SIGKILL to the trainer itself
+("orphan": how long its workers outlive it; each ends at its pipe's EOF, once it has finished
+the share it was computing). On the 2-core machine, shared with other jobs:
 
-    group-sigterm 60 group SIGTERMs: 0 hung (no stop within 30 s); stop took median 2.083 s, 99th percentile 2.131 s, max 2.135 s
-    worker-kill   60 worker SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.038 s, 99th percentile 0.063 s, max 0.065 s
-    deferred      60 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 2.040 s, 99th percentile 2.114 s, max 2.115 s
-    plain         60 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 0.020 s, 99th percentile 0.038 s, max 0.041 s
+    worker-kill   6 worker SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.033 s, 99th percentile 0.061 s, max 0.062 s
+    ctrl-c        6 Ctrl-C's: 0 hung (no stop within 30 s); stop took median 0.018 s, 99th percentile 0.035 s, max 0.036 s
+    group-sigterm 6 group SIGTERMs: 0 hung (no stop within 30 s); stop took median 0.016 s, 99th percentile 0.021 s, max 0.022 s
+    orphan        6 trainer SIGKILLs: 0 hung (no stop within 30 s); stop took median 1.570 s, 99th percentile 2.008 s, max 2.017 s
 
-Mode orphan SIGKILLs the trainer itself; ``--signals 20`` in a later window (its workers gone
-within 0.032 s every time, whatever they were doing):
+``python tests/bench.py --pool`` times an iteration's 64 rollouts in `ailrs.Workers` and in the
+stdlib's ProcessPoolExecutor, 2 workers each (interleaved; the same rollouts), then SIGKILLs a
+trainer of each in the middle of a collect. On the 2-core machine, loaded by other jobs
+(load average 4.4), so the speeds are equal within its noise:
 
-    orphan        20 trainer SIGKILLs: 0 hung (no stop within 30 s); stop took median 0.023 s, 99th percentile 0.032 s, max 0.032 s
+    an iteration's 64 rollouts on 2 workers (best / median of 8, interleaved); the same rollouts: True
+      ailrs.Workers        1.037 / 2.124 s
+      ProcessPoolExecutor  1.135 / 1.934 s
+      ours   pool: 0 of 2 workers alive 3 s after their trainer was SIGKILLed
+      stdlib pool: 2 of 2 workers alive 3 s after their trainer was SIGKILLed
+
+The stdlib's workers wait on a call queue whose writing end they hold themselves, so they never
+see EOF: they stay until killed by hand. BLAS threads (`python ailrs.py --iters 20 --workers 2`,
+twice each, interleaved, same load): with OPENBLAS_NUM_THREADS=1 in the environment 32.9 and
+35.5 s of CPU (wall 66.6, 55.8 s), without it 41.8 and 43.2 s (wall 54.2, 69.1 s), the code
+before this one (which set one BLAS thread in its workers alone) 43.0 s (wall 67.2 s): one BLAS
+thread saves about a fifth of the CPU, in the trainer's own BLAS calls (the discriminator's
+matrix products), not in the workers'; the wall time moved within the machine's noise.
 
 ``python tests/bench.py --gymnasium --steps 2000``: ailrs/Highway-v0's vector env made 1,725 and
 3,093 env steps a second at 8 and 32 envs, against gymnasium's ``SyncVectorEnv``'s 379 and 331;
@@ -272,24 +289,20 @@ def lidar_timings(rays=(16, 360), repeats=5, scans=500, seed=0):
         print(f"{n_rays:4d} rays: " + "   ".join(cells), flush=True)
 
 
-SIGNAL_MODES = ("deferred", "plain", "group-sigterm", "worker-kill", "orphan")
+SIGNAL_MODES = ("ctrl-c", "group-sigterm", "worker-kill", "orphan")
 
 
 def _signals_child(mode):
     """--signals' child: train the experiment's highway with 2 workers again and again, each
     time until it is stopped; print "go" as a run starts and "stopped" as the KeyboardInterrupt
-    (or, in mode worker-kill, ailrs.WorkerDied) comes out of train. Mode "plain" trains without
-    deferring the signals (`ailrs._stop_signals_deferred` a null context); "group-sigterm"
+    (or, in mode worker-kill, ailrs.WorkerDied) comes out of train. Mode "group-sigterm"
     handles SIGTERM as the command line does."""
-    import contextlib
     import faulthandler
     import signal
 
     import ailrs
     import highway
     from expert import Expert, record
-    if mode == "plain":
-        ailrs._stop_signals_deferred = contextlib.nullcontext
     if mode == "group-sigterm":
         signal.signal(signal.SIGTERM, highway._raise_terminated)
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung stop: where it hangs
@@ -323,7 +336,7 @@ def _running(pid):
 
 def signals(trials, mode, seed=0, patience=30.0):
     """Stop a child training with 2 workers `trials` times, each a uniform 0.05-1.0 s after a
-    run started: by a Ctrl-C (SIGINT) to the child (modes deferred and plain), a SIGTERM to its
+    run started: by a Ctrl-C (SIGINT) to the child (mode ctrl-c), a SIGTERM to its
     whole process group (group-sigterm: what `timeout`, `kill -- -PGID` or Slurm send), or a
     SIGKILL to one of its workers (worker-kill). A stop that takes longer than `patience`
     seconds counts as hung (the child is then killed and restarted). Mode orphan SIGKILLs the
@@ -385,11 +398,119 @@ def signals(trials, mode, seed=0, patience=30.0):
         os.killpg(child.pid, signal.SIGKILL)
         child.wait()
     stops = np.array(stops) if stops else np.zeros(1)
-    what = {"deferred": "Ctrl-C's", "plain": "Ctrl-C's", "group-sigterm": "group SIGTERMs",
+    what = {"ctrl-c": "Ctrl-C's", "group-sigterm": "group SIGTERMs",
             "worker-kill": "worker SIGKILLs", "orphan": "trainer SIGKILLs"}[mode]
     print(f"{mode:13s} {trials} {what}: {hung} hung (no stop within {patience:.0f} s); "
           f"stop took median {np.median(stops):.3f} s, 99th percentile "
           f"{np.percentile(stops, 99):.3f} s, max {stops.max():.3f} s", flush=True)
+
+
+def _pool_setup(seed=0):
+    """The experiment's highway maker and an iteration's 2N (theta, env seed) pairs around a
+    policy fitted by BC, with its mu and sigma."""
+    import ailrs
+    config = ailrs.Config()
+    demos = ailrs.record_demonstrations(dataclasses_replace(config, demo_episodes=3))
+    theta, mu, sigma = ailrs.fit_bc(demos.observations, demos.actions, 5, steps=200)
+    rng = np.random.default_rng(seed)
+    thetas = [theta + 0.05 * rng.standard_normal(theta.shape)
+              for _ in range(2 * config.n_directions)]
+    seeds = [int(s) for s in rng.integers(0, 2**31 - 1, len(thetas))]
+    return ailrs.highway_maker(config), thetas, mu, sigma, seeds
+
+
+def dataclasses_replace(config, **changes):
+    import dataclasses
+    return dataclasses.replace(config, **changes)
+
+
+_POOL_ENV = {}
+
+
+def _pool_init(maker):
+    _POOL_ENV["env"], _POOL_ENV["batches"] = maker(), {}
+
+
+def _pool_share(share):
+    import ailrs
+    return [(r.observations, r.actions, r.env_return, r.length, r.last_info)
+            for r in ailrs.collect_batched(_POOL_ENV["env"], _POOL_ENV["batches"], *share)]
+
+
+def _stdlib_collect(executor, count, thetas, mu, sigma, seeds):
+    import ailrs
+    shares = [(thetas[i::count], mu, sigma, seeds[i::count]) for i in range(count)]
+    rollouts = [None] * len(thetas)
+    for i, share in enumerate(executor.map(_pool_share, shares)):
+        rollouts[i::count] = [ailrs.Rollout(*fields) for fields in share]
+    return rollouts
+
+
+def _pool_child(kind):
+    """--pool's child: start a pool of 2 workers of `kind` (ours or stdlib), print their pids,
+    then collect iterations until killed."""
+    import concurrent.futures
+    import ailrs
+    maker, thetas, mu, sigma, seeds = _pool_setup()
+    if kind == "ours":
+        pool = ailrs.Workers(maker, 2)
+        pids = [p.pid for p in pool.processes]
+        run = lambda: pool.collect(thetas, mu, sigma, seeds)   # noqa: E731
+    else:
+        pool = concurrent.futures.ProcessPoolExecutor(2, initializer=_pool_init, initargs=(maker,))
+        pool.submit(int).result()
+        run = lambda: _stdlib_collect(pool, 2, thetas, mu, sigma, seeds)   # noqa: E731
+        run()
+        pids = list(pool._processes)
+    print(" ".join(map(str, pids)), flush=True)
+    while True:
+        run()
+
+
+def pool_comparison(repeats=8):
+    """Seconds an iteration's 2N rollouts take in ailrs.Workers(2) and in the stdlib's
+    ProcessPoolExecutor(2) (best of `repeats`, after a warm-up), and how many of each pool's
+    workers are still alive 3 s after their trainer is SIGKILLed in the middle of a collect."""
+    import concurrent.futures
+    import os
+    import signal
+    import subprocess
+    import ailrs
+    maker, thetas, mu, sigma, seeds = _pool_setup()
+    ours = ailrs.Workers(maker, 2)
+    stdlib = concurrent.futures.ProcessPoolExecutor(2, initializer=_pool_init, initargs=(maker,))
+    runs = {"ailrs.Workers": lambda: ours.collect(thetas, mu, sigma, seeds),
+            "ProcessPoolExecutor": lambda: _stdlib_collect(stdlib, 2, thetas, mu, sigma, seeds)}
+    try:
+        got = {name: run() for name, run in runs.items()}     # warm-up, and the rollouts
+        times = {name: [] for name in runs}
+        for _ in range(repeats):                # interleaved: a busy moment hits both alike
+            for name, run in runs.items():
+                start = time.perf_counter()
+                run()
+                times[name].append(time.perf_counter() - start)
+    finally:
+        ours.stop()
+        stdlib.shutdown(cancel_futures=True)
+    same = all(np.array_equal(a.observations, b.observations) and a.env_return == b.env_return
+               for a, b in zip(*got.values()))
+    print(f"an iteration's {len(thetas)} rollouts on 2 workers (best / median of {repeats}, "
+          f"interleaved); the same rollouts: {same}")
+    for name, seconds in times.items():
+        print(f"  {name:20s} {min(seconds):.3f} / {np.median(seconds):.3f} s")
+    for kind in ("ours", "stdlib"):
+        child = subprocess.Popen([sys.executable, __file__, "--pool-child", kind],
+                                 stdout=subprocess.PIPE, text=True)
+        pids = [int(word) for word in child.stdout.readline().split()]
+        time.sleep(0.5)                          # in the middle of a collect
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+        time.sleep(3.0)
+        alive = [pid for pid in pids if _running(pid)]
+        print(f"  {kind:6s} pool: {len(alive)} of {len(pids)} workers alive 3 s after their "
+              "trainer was SIGKILLed")
+        for pid in alive:                        # ours to clean up: they were started here
+            os.kill(pid, signal.SIGKILL)
 
 
 def vector_steps_per_second(env, steps, seed=0, repeats=3):
@@ -466,17 +587,26 @@ def main(argv=None):
                         help="the training seeds of every --sweep setting")
     parser.add_argument("--processes", type=int, default=2, help="--sweep runs at once")
     parser.add_argument("--signals", type=int, metavar="TRIALS",
-                        help="stop training at random moments, TRIALS times a mode: Ctrl-C as "
-                             "ailrs handles it and without deferring it, SIGTERM to the process "
-                             "group, SIGKILL to a worker or to the trainer (slow)")
+                        help="stop training at random moments, TRIALS times a mode: Ctrl-C, "
+                             "SIGTERM to the process group, SIGKILL to a worker or to the "
+                             "trainer (slow)")
     parser.add_argument("--signals-modes", nargs="+", choices=SIGNAL_MODES,
                         default=list(SIGNAL_MODES), help="which ways --signals measures")
     parser.add_argument("--signals-child", choices=SIGNAL_MODES, help=argparse.SUPPRESS)
+    parser.add_argument("--pool", action="store_true",
+                        help="ailrs.Workers against ProcessPoolExecutor: speed, and workers "
+                             "left behind by a SIGKILLed trainer")
+    parser.add_argument("--pool-child", choices=("ours", "stdlib"), help=argparse.SUPPRESS)
     parser.add_argument("--gymnasium", action="store_true",
                         help="ailrs/Highway-v0's vector env against SyncVectorEnv (needs gymnasium)")
     args = parser.parse_args(argv)
     if args.signals_child:
         _signals_child(args.signals_child)
+    if args.pool_child:
+        _pool_child(args.pool_child)
+    if args.pool:
+        pool_comparison()
+        return 0
     if args.signals is not None:
         if args.signals < 1:
             parser.exit(2, "tests/bench.py: --signals must be >= 1\n")
