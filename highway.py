@@ -62,6 +62,7 @@ never imports gymnasium). ``python highway.py`` shows a short drive in the termi
 import argparse
 import functools
 import math
+import os
 import signal
 import sys
 import time
@@ -1292,9 +1293,12 @@ def run_command_line(prog, main, argv=None):
     """Run a command line's ``main(argv)`` so that it never ends in a traceback for a signal or
     the file system: Ctrl-C exits 130, SIGTERM 143, SIGHUP 129, each with one line; an OSError
     exits 1 with one line naming the path; so does a pymunk this file cannot run on. Printing
-    never fails on an output encoding without θ or ± (they print as "?"). A stop raised while
-    a finalizer ran (pymunk frees its spaces in one), which Python would print and drop, is
-    raised again 1 ms later, outside it (`sys.unraisablehook`, then SIGALRM)."""
+    never fails on an output encoding without θ or ± (they print as "?").
+
+    A stop is raised only outside pymunk's Python code: pymunk's finalizers and C callbacks
+    drop an exception raised in them, or crash (a segfault freeing a body during garbage
+    collection), so one that lands there, or that another finalizer dropped
+    (`sys.unraisablehook`), is raised again 1 ms later (SIGALRM)."""
     for stream in (sys.stdout, sys.stderr):   # any output encoding: "?" for what it lacks
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="replace")
@@ -1302,22 +1306,31 @@ def run_command_line(prog, main, argv=None):
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)
         return 1
-    dropped = []
+    pending, inside_pymunk = [], os.path.dirname(pymunk.__file__) + os.sep
 
-    def redeliver(unraisable):
-        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
-            return hook(unraisable)
-        dropped.append(unraisable.exc_value)
+    def later(stop):
+        pending.append(stop)
         signal.setitimer(signal.ITIMER_REAL, 0.001)
 
-    def raise_dropped(signum, frame):
-        if dropped:
-            raise dropped.pop()
+    def on_signal(signum, frame):
+        if signum == signal.SIGALRM and not pending:
+            return
+        stop = (pending.pop() if signum == signal.SIGALRM else KeyboardInterrupt()
+                if signum == signal.SIGINT else Terminated(signum))
+        while frame is not None and not frame.f_code.co_filename.startswith(inside_pymunk):
+            frame = frame.f_back
+        if frame is not None:
+            return later(stop)
+        raise stop
 
-    previous = {signum: signal.signal(signum, _raise_terminated)
-                for signum in (signal.SIGTERM, signal.SIGHUP)}
-    previous[signal.SIGALRM] = signal.signal(signal.SIGALRM, raise_dropped)
-    hook, sys.unraisablehook = sys.unraisablehook, redeliver
+    def on_unraisable(unraisable):
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            return hook(unraisable)
+        later(unraisable.exc_value)
+
+    stops = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)
+    previous = {signum: signal.signal(signum, on_signal) for signum in stops}
+    hook, sys.unraisablehook = sys.unraisablehook, on_unraisable
     try:
         return main(argv)
     except Terminated as stop:

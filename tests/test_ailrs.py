@@ -480,7 +480,7 @@ def test_load_state_rejects_bad_files(demos, tmp_path):
     for path, message in ((truncated, "not a readable .npz"), (garbage, "not a readable .npz"),
                           (missing, "lacks theta"), (nan, "stat_m2 must be finite floats"),
                           (wrong_shape, "D must fit"),
-                          (tmp_path / "absent.npz", "No such file"), (tmp_path, "not a regular")):
+                          (tmp_path / "absent.npz", "No such file"), (tmp_path, "is a folder")):
         with pytest.raises(ValueError, match=message) as error:
             ailrs.load_state(path)
         assert str(path) in str(error.value) and "\n" not in str(error.value)
