@@ -650,8 +650,15 @@ def test_a_run_with_workers_under_a_profiler(tmp_path):
     assert (tmp_path / "run" / "results.json").is_file() and (tmp_path / "profile").is_file()
 
 
-def test_the_help_runs_under_pdb():
-    # pdb runs the script as its own __main__ too: continue to the end, then quit.
+def test_the_help_runs_under_pdb(tmp_path):
+    # pdb runs the script as its own __main__ too: continue to the end, then quit. Python 3.13's
+    # pdb keeps a script's --help for itself (its own flag): there the test has nothing to run.
+    probe = tmp_path / "probe.py"
+    probe.write_text("print('the script ran')\n")
+    r = subprocess.run([sys.executable, "-m", "pdb", str(probe), "--help"], input="c\nq\n",
+                       capture_output=True, text=True, timeout=60)
+    if "the script ran" not in r.stdout:
+        pytest.skip("this Python's pdb reads a script's --help as its own")
     r = subprocess.run([sys.executable, "-m", "pdb", "ailrs.py", "--help"], cwd=ROOT,
                        input="c\nq\n", capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
