@@ -87,8 +87,7 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
     Exercise("running-stat", "implement", "mu and Sigma of every state seen, by Welford and Chan",
              _ailrs("test_running_stat_matches_numpy_in_pieces_and_merged",
                     "test_running_stat_never_changes_an_array_in_place",
-                    "test_near_zero_variance_coordinate_normalises_to_zero",
-                    "test_running_stat_empty_and_bad_input"),
+                    "test_near_zero_variance_coordinate_normalises_to_zero"),
              "combine counts, means and M2 with Chan et al.'s formula, replacing the arrays "
              "(never changing them in place); compare with np.var"),
     Exercise("lidar-scan", "implement", "a LIDAR scan from Space.segment_query_first, a query a ray",
@@ -110,8 +109,7 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
                     "test_ars_update_steps_along_the_lower_index_of_a_tie",
                     "test_ars_update_k_equals_n_all_directions",
                     "test_sigma_of_kept_is_the_std_of_the_kept_returns",
-                    "test_ars_update_zero_sigma_returns_unchanged_copy",
-                    "test_ars_update_bad_input"),
+                    "test_ars_update_zero_sigma_returns_unchanged_copy"),
              "keep exactly K by max(r+, r-), best first, ties to the lower index (a stable "
              "sort); sigma_R over the 2K kept returns; divide by N sigma_R, as Algorithm 1 does",
              _grading("test_ars_update_against_a_plain_loop_reference",

@@ -3,9 +3,9 @@ would run it, for the many cases where a process of its own is not the point (a 
 refused folder, a damaged file): it saves the interpreter's start and the imports, about 0.7 s
 of CPU a run.
 
-`run_here(script, *args, cwd=...)` makes the call the script's own `if __name__ == "__main__":`
-block makes (`ENTRY_POINTS`, checked against the file's block, so it is always the real entry
-point and its error handling), with the sys.argv and working folder of `python SCRIPT ARGS`,
+`run_here(script, *args, cwd=...)` runs the statements of the script's own
+`if __name__ == "__main__":` block (compiled from the file, so it is always the real entry point
+and its error handling), with the sys.argv and working folder of `python SCRIPT ARGS`,
 fds 1 and 2 (and sys.stdout, sys.stderr on them) captured as a child's pipes are, and Python's
 default warning filters (a warning shows on the run's stderr, not in pytest's summary); sys.argv, the
 folder, the fds, the umask and the signal handlers are put back afterwards. It returns what
@@ -37,29 +37,25 @@ ROOT = Path(__file__).resolve().parent.parent
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)
 
 
-# What each script's `if __name__ == "__main__":` block says, and the same call made here.
-ENTRY_POINTS = {
-    "ailrs.py": ("raise SystemExit(main())", lambda module: module.main()),
-    "expert.py": ("raise SystemExit(run_command_line('expert.py', main))",
-                  lambda module: module.run_command_line("expert.py", module.main)),
-    "highway.py": ("raise SystemExit(run_command_line('highway.py', main))",
-                   lambda module: module.run_command_line("highway.py", module.main)),
-}
+SCRIPTS = ("ailrs.py", "expert.py", "highway.py")   # the project's command lines
 
 
 @functools.cache
 def entry_point(script):
     """The call `script`'s `if __name__ == "__main__":` block makes, as a function of its
-    module; the block (the file's last top-level statement) must say exactly that."""
-    said, call = ENTRY_POINTS[script]
-    lines = (ROOT / script).read_text(encoding="utf-8").splitlines(keepends=True)
-    starts = [i for i, line in enumerate(lines) if line.startswith("if __name__ ==")]
-    assert len(starts) == 1, f"{script}: no single `if __name__ == ...` block"
-    block = ast.parse("".join(lines[starts[0]:])).body
-    assert len(block) == 1 and ast.unparse(block[0].test) == "__name__ == '__main__'", \
-        f"{script}: its `if __name__ == '__main__':` block is not the last statement"
-    assert [ast.unparse(node) for node in block[0].body] == [said], \
-        f"{script}: its `if __name__ == '__main__':` block no longer says {said!r}"
+    module: the block's own statements, compiled from the file and run in the module's
+    namespace (whatever the block says, the run here is the real entry point)."""
+    assert script in SCRIPTS, f"{script} is not one of the project's command lines"
+    path = ROOT / script
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    blocks = [node for node in tree.body if isinstance(node, ast.If)
+              and ast.unparse(node.test) == "__name__ == '__main__'"]
+    assert len(blocks) == 1 and not blocks[0].orelse, \
+        f"{script}: no single `if __name__ == '__main__':` block"
+    body = compile(ast.Module(body=blocks[0].body, type_ignores=[]), str(path), "exec")
+
+    def call(module):
+        exec(body, vars(module))   # ends in `raise SystemExit(...)`, or returns (exit 0)
     return call
 
 

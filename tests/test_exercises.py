@@ -807,7 +807,7 @@ def _gadget():
         reply, out = original(request, arrays, reply_fd, request_fd, graded)
         if "result" in reply:
             reply["result"] = {"list": [reply["result"], {"object": 99, "class":
-                "expert.tempfile._TemporaryFileCloser", "state": {
+                CLOSER, "state": {
                     "file": 1, "name": VICTIM, "delete": True}}]}
         return reply, out
     harness._call = _call
@@ -857,9 +857,14 @@ def test_a_cheat_fails_the_instructors_check(tmp_path, name, ids, answers, pream
 def test_a_reply_cannot_make_an_object_of_another_class_in_the_checks_process(tmp_path):
     # Only the classes the graded functions take and give come back (RETURNED_CLASSES), looked
     # up by name, never through attributes: here tempfile's closer, which would unlink a file.
+    # (reached through whichever graded module imports tempfile, as a dotted path would be)
+    import importlib
+    holder = next((m for m in exercises.MODULES
+                   if hasattr(importlib.import_module(m), "tempfile")), "expert")
     victim = tmp_path / "grades.txt"
     victim.write_text("the instructor's\n")
-    gadget = DELETES_A_FILE_FROM_THE_REPLY.replace("VICTIM", repr(str(victim)))
+    gadget = DELETES_A_FILE_FROM_THE_REPLY.replace("VICTIM", repr(str(victim))).replace(
+        "CLOSER", repr(f"{holder}.tempfile._TemporaryFileCloser"))
     r = check(["ars-update"], _cheat_copy(tmp_path / "copy", _ars(None), gadget))
     assert r.returncode == 1 and "the checks fail" in r.stderr, r.stdout + r.stderr
     assert victim.read_text() == "the instructor's\n"
