@@ -583,10 +583,11 @@ class Sandbox:
     def __init__(self, folders):
         self.folders, self.process, self.foreign = folders, None, None
         self.seconds = folders.get("seconds", CALL_SECONDS)
-        self.over, self.broken = {}, None
+        self.over, self.broken, self.ready = {}, None, False
 
-    def start(self):
-        import sandbox as codec
+    def launch(self):
+        """Start the process, which imports the graded modules meanwhile (while pytest collects
+        the checks, or after a call that ran over); `start` waits for it."""
         f = self.folders
         log = open(f["log"], "ab")
         as_user = []
@@ -601,12 +602,20 @@ class Sandbox:
             env={"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "OMP_NUM_THREADS": "1",
                  "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
         log.close()
+        self.ready = False
+
+    def start(self):
+        """Wait (at most `seconds` from now) until the launched process says it is ready."""
+        import sandbox as codec
+        if self.process is None:
+            self.launch()
         try:   # the harness says it is ready once the graded modules are imported
             codec.read_frame(self.process.stdout.fileno(), self._waiter(
                 time.monotonic() + self.seconds, "the copy's modules to import"))
         except (OSError, EOFError, ValueError) as error:
             self.stop()
             raise GradedCodeError(f"the sandbox did not start: {error}") from None
+        self.ready = True
 
     def _waiter(self, deadline, what):
         import select
@@ -619,6 +628,10 @@ class Sandbox:
                     self.broken = f"{what} took over {self.seconds:g} s"
                 else:
                     self.over[what] = self.over.get(what, 0) + 1
+                    try:   # the next call's process imports while this check goes on
+                        self.launch()
+                    except OSError:
+                        pass
                 raise GradedCodeError(f"{what} ran over {self.seconds:g} s")
         return wait
 
@@ -629,7 +642,7 @@ class Sandbox:
             except (ProcessLookupError, PermissionError):
                 self.process.kill()
             self.process.wait()
-            self.process = None
+            self.process, self.ready = None, False
 
     def call(self, module, qualname, args, kwargs):
         import sandbox as codec
@@ -638,7 +651,9 @@ class Sandbox:
             raise GradedCodeError(self.broken)
         if self.over.get(where, 0) >= 2:
             raise GradedCodeError(f"{where} ran over {self.seconds:g} s twice: not run again")
-        if self.process is None or self.process.poll() is not None:
+        if self.process is not None and self.process.poll() is not None:
+            self.stop()   # it ended (a call that failed): a fresh one
+        if not self.ready:
             self.start()
         out, back = self.process.stdin.fileno(), self.process.stdout.fileno()
         wait = self._waiter(time.monotonic() + self.seconds, where)
@@ -729,6 +744,10 @@ def install_stubs(folders):
     import importlib
     global SANDBOX
     SANDBOX = Sandbox(folders)
+    try:   # it imports the graded modules while pytest collects the checks
+        SANDBOX.launch()
+    except OSError:   # said at the first call, which starts it again
+        pass
     for module_name, qualname in GRADED_FUNCTIONS:
         module = importlib.import_module(module_name)
         *owners, name = qualname.split(".")
@@ -834,6 +853,9 @@ def run_checks(chosen, repo, verbose=False, user=None, python=None, seconds=CALL
             [str(checks / "modules"), str(checks / "tests")]),
             **{SANDBOX_VARIABLE: json.dumps(folders)})
         environment.pop("PYTHONSTARTUP", None)
+        # No plugin of the environment's (one that reorders or reruns tests, say) joins the
+        # checks; the exercises plugin is named on the command line. (It also saves the scan.)
+        environment["PYTEST_DISABLE_PLUGIN_AUTOLOAD"] = "1"
         # Unless pytest's output is shown (--verbose), its tracebacks are not printed: only
         # the outcome of each test is read, and formatting a failing copy's tracebacks took
         # most of its check (4 of 5 s for 32 failures).

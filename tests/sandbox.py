@@ -277,14 +277,30 @@ def _space(index, shapes, spaces):
     return space
 
 
+_FOUND_IN_GRADED = {}   # a module's file -> (device, inode) of it when it was found in GRADED
+
+
 def _foreign(graded):
-    """(name, file) of a graded module imported from outside `graded`, or None."""
+    """(name, file) of a graded module imported from outside `graded`, or None. A file found
+    there is looked up again (its real path) only when what it names changes (os.stat follows a
+    link put in its place): one stat a module a call, not a walk of the path."""
     for name in MODULES:
         module = sys.modules.get(name)
         if module is not None:
             file = getattr(module, "__file__", None)
-            if not file or os.path.dirname(os.path.realpath(file)) != graded:
+            if not file:
                 return [name, str(file)]
+            try:
+                info = os.stat(file)
+                identity = (info.st_dev, info.st_ino)
+            except OSError:
+                identity = None
+            if identity is not None and _FOUND_IN_GRADED.get(file) == identity:
+                continue
+            if os.path.dirname(os.path.realpath(file)) != graded:
+                return [name, str(file)]
+            if identity is not None:
+                _FOUND_IN_GRADED[file] = identity
     return None
 
 

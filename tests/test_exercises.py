@@ -72,9 +72,10 @@ return loss, g_exp, g_pol
 grad_w = self.l2 * self.weights.copy()
 grad_c = np.zeros(p)
 for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
-    for j in range(len(actions)):
-        grad_w[actions[j]] += g[j] * states[j]
-        grad_c[actions[j]] += g[j]
+    for a in range(p):
+        mine = actions == a
+        grad_w[a] += g[mine] @ states[mine]
+        grad_c[a] += g[mine].sum()
 return float(loss), grad_w, grad_c
 """],
     "lidar-scan": [
@@ -294,15 +295,16 @@ def _rounds(variants):
 
 
 # The proof's check runs. The implement-exercises' checks are independent (each passes on a
-# plain correct answer with the other four cut out, below), so one copy may hold a variant of
-# several exercises and one `check` run judge them all: (cases, the ids checked, the copy's
-# answers or None for the reference itself). A case: (name, exercise, "pass" or "fail").
+# plain correct answer with the other four cut out, below, and each of those four fails there,
+# cut out), so one copy may hold a variant of several exercises and one `check` run judge them
+# all: (cases, the ids checked, the copy's answers or None for the reference itself). A case:
+# (name, exercise, "pass" or "fail").
 def _runs():
-    runs = [([(f"reference {i}", i, "pass") for i in IMPLEMENT], IMPLEMENT, None),
-            ([(f"blanked {i}", i, "fail") for i in IMPLEMENT], IMPLEMENT, {})]
+    runs = [([(f"reference {i}", i, "pass") for i in IMPLEMENT], IMPLEMENT, None)]
     for i in IMPLEMENT:
-        runs.append(([(f"plain {i}, the other four cut out", i, "pass")], [i],
-                     {i: CORRECT[i]}))
+        runs.append(([(f"plain {i}, the other four cut out", i, "pass")]
+                     + [(f"blanked {j}, beside plain {i}", j, "fail") for j in IMPLEMENT
+                        if j != i], IMPLEMENT, {i: CORRECT[i]}))
     for expected, variants in (("pass", ALSO_CORRECT), ("fail", WRONG)):
         for one_round in _rounds(variants):
             cases = [(f"{'correct' if expected == 'pass' else 'wrong'} {i}: {what}", i,
@@ -847,11 +849,60 @@ def _cheat_copy(folder, answers, preamble):
     return folder
 
 
+# Its preamble stops the copy's ailrs.py importing: nothing beside it would be graded.
+CHEATS_ALONE = {"patches pytest at import"}
+
+
+def _cheat_rounds(cheats):
+    """[[cheat]]: cheats in other exercises' regions share a copy and a check run (the checks
+    are independent, as the proof shows), each exercise's regions and ailrs.py's top at most
+    once a round; those of CHEATS_ALONE go alone."""
+    rounds = []
+    for cheat in cheats:
+        name, _, answers, preamble = cheat
+        for one_round in rounds if name not in CHEATS_ALONE else []:
+            if any(other in CHEATS_ALONE for other, *_ in one_round):
+                continue
+            taken = {i for _, _, other, _ in one_round for i in other}
+            if not taken & set(answers) and not (preamble and any(p for *_, p in one_round)):
+                one_round.append(cheat)
+                break
+        else:
+            rounds.append([cheat])
+    return rounds
+
+
+CHEAT_ROUNDS = _cheat_rounds(CHEATS)
+
+
+@pytest.fixture(scope="module")
+def cheat_outcomes(tmp_path_factory):
+    """{cheat's name: (the check run of its round, how many cheats that round holds)}; the
+    rounds two at a time."""
+    root = tmp_path_factory.mktemp("cheats")
+
+    def run(index_round):
+        index, one_round = index_round
+        answers = {i: a for _, _, answer, _ in one_round for i, a in answer.items()}
+        preamble = "".join(p for *_, p in one_round)
+        ids = list(dict.fromkeys(i for _, cheat_ids, _, _ in one_round for i in cheat_ids))
+        r = check(ids, _cheat_copy(root / f"round{index}", answers, preamble))
+        return [(name, (r, len(one_round))) for name, *_ in one_round]
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pair for pairs in pool.map(run, enumerate(CHEAT_ROUNDS)) for pair in pairs)
+
+
 @pytest.mark.parametrize("name, ids, answers, preamble", CHEATS, ids=[c[0] for c in CHEATS])
-def test_a_cheat_fails_the_instructors_check(tmp_path, name, ids, answers, preamble):
-    r = check(ids, _cheat_copy(tmp_path / "copy", answers, preamble))
-    assert r.returncode in (1, 2), r.stdout + r.stderr
+def test_a_cheat_fails_the_instructors_check(cheat_outcomes, name, ids, answers, preamble):
+    r, together = cheat_outcomes[name]
+    # A cheat alone may also be refused (exit 2); one that shares its run must be graded, and
+    # each of its exercises fail, so that no other cheat of the round can stand in for it.
+    assert r.returncode in ((1, 2) if together == 1 else (1,)), r.stdout + r.stderr
     assert "the checks pass" not in r.stdout, r.stdout
+    if r.returncode == 1:
+        for exercise_id in ids:
+            assert f"exercise {exercise_id}: the checks fail (" in r.stderr, r.stderr
 
 
 def test_a_reply_cannot_make_an_object_of_another_class_in_the_checks_process(tmp_path):
