@@ -455,6 +455,8 @@ def still_cut(repo):
 # tree's code.
 SANDBOX_VARIABLE = "AILRS_EXERCISE_SANDBOX"   # set by run_checks: the scratch folder (JSON)
 CALL_SECONDS = 60                              # one call of graded code, at most
+STARTUP_SECONDS = 120                          # the sandbox's Python, numpy and pymunk, at most
+STARTING, IMPORTING = "the sandbox's Python and packages to start", "the copy's modules to import"
 MODULE_BYTES = 4 << 20                         # a graded module's size, at most
 THIRD_PARTY = ("numpy", "pymunk")              # what the graded modules may import
 
@@ -576,9 +578,10 @@ class GradedCodeError(RuntimeError):
 
 
 class Sandbox:
-    """The graded modules' process (a process group of its own), started at the first call and
-    again after one that failed. A call runs at most folders["seconds"]; a function that ran
-    over twice is not run again, and modules that take longer than that to import not at all."""
+    """The graded modules' process (a process group of its own), started as the checks begin
+    and again after a call that failed. A call runs at most folders["seconds"]; a function that
+    ran over twice is not run again, and modules that take longer than that to import (after
+    the sandbox's Python, numpy and pymunk have) not at all."""
 
     def __init__(self, folders):
         self.folders, self.process, self.foreign = folders, None, None
@@ -587,7 +590,7 @@ class Sandbox:
 
     def launch(self):
         """Start the process, which imports the graded modules meanwhile (while pytest collects
-        the checks, or after a call that ran over); `start` waits for it."""
+        the checks); `start` waits for it."""
         f = self.folders
         log = open(f["log"], "ab")
         as_user = []
@@ -605,34 +608,35 @@ class Sandbox:
         self.ready = False
 
     def start(self):
-        """Wait (at most `seconds` from now) until the launched process says it is ready."""
+        """Wait until the launched process says it is ready: its Python and packages within
+        STARTUP_SECONDS (a loaded machine's time, not the copy's), then the graded modules'
+        import within `seconds`."""
         import sandbox as codec
         if self.process is None:
             self.launch()
-        try:   # the harness says it is ready once the graded modules are imported
-            codec.read_frame(self.process.stdout.fileno(), self._waiter(
-                time.monotonic() + self.seconds, "the copy's modules to import"))
+        fd = self.process.stdout.fileno()
+        try:   # the harness says so once numpy and pymunk, then the graded modules, are imported
+            codec.read_frame(fd, self._waiter(time.monotonic() + STARTUP_SECONDS, STARTING,
+                                              STARTUP_SECONDS))
+            codec.read_frame(fd, self._waiter(time.monotonic() + self.seconds, IMPORTING))
         except (OSError, EOFError, ValueError) as error:
             self.stop()
             raise GradedCodeError(f"the sandbox did not start: {error}") from None
         self.ready = True
 
-    def _waiter(self, deadline, what):
+    def _waiter(self, deadline, what, seconds=None):
         import select
+        seconds = self.seconds if seconds is None else seconds
 
         def wait():
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([self.process.stdout.fileno()], [], [], left)[0]:
                 self.stop()
-                if what == "the copy's modules to import":
-                    self.broken = f"{what} took over {self.seconds:g} s"
+                if what in (STARTING, IMPORTING):
+                    self.broken = f"{what} took over {seconds:g} s"
                 else:
                     self.over[what] = self.over.get(what, 0) + 1
-                    try:   # the next call's process imports while this check goes on
-                        self.launch()
-                    except OSError:
-                        pass
-                raise GradedCodeError(f"{what} ran over {self.seconds:g} s")
+                raise GradedCodeError(f"{what} ran over {seconds:g} s")
         return wait
 
     def stop(self):

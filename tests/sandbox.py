@@ -24,6 +24,7 @@ import types
 
 MODULES = ("ailrs", "highway", "lidar", "expert")
 OBJECT_MODULES = MODULES + ("toy_env",)   # objects of these classes travel as their state
+PACKAGES = ("numpy", "pymunk")            # imported first, before the graded modules
 
 
 # ------------------------------------------------------------------ frames
@@ -375,6 +376,12 @@ def main(graded, helpers, site):
     here = os.path.dirname(os.path.abspath(__file__))
     sys.path[:] = [graded, helpers, site] + [p for p in sys.path if os.path.abspath(p) != here]
     graded = os.path.realpath(graded)
+    for name in PACKAGES:   # not the copy's code: the grader gives their import its own bound
+        try:
+            importlib.import_module(name)
+        except Exception:
+            pass
+    write_frame(reply_fd, {"started": True}, [])
     for name in MODULES:   # a module that fails to import says so at each call instead
         try:
             importlib.import_module(name)

@@ -534,15 +534,17 @@ def test_a_copy_checks_itself_on_the_tests_it_has(tmp_path):
     folder = exercises.write_student_copy(tmp_path / "solved", [])   # nothing cut, no hidden
     # Only the copy's four modules join a check: not a sitecustomize.py (or conftest.py) of it.
     (folder / "sitecustomize.py").write_text(f"open({str(tmp_path / 'ran')!r}, 'w').close()\n")
-    r = check("ars-update", folder, tool=folder / "tests" / "exercises.py")
+    r = check(["ars-update", "running-stat"], folder, tool=folder / "tests" / "exercises.py")
     assert not (tmp_path / "ran").exists()
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "the grader also runs hidden checks" in r.stdout
-    ran = re.search(r"\((\d+) passed", r.stdout)
-    assert ran and int(ran[1]) >= len(exercises.BY_ID["ars-update"].checks), r.stdout
-    alone = check("running-stat", folder, tool=folder / "tests" / "exercises.py")   # none hidden
-    assert alone.returncode == 0 and "(4 passed)" in alone.stdout, alone.stdout + alone.stderr
-    assert "hidden" not in alone.stdout
+    ars, stat = (next(line for line in r.stdout.splitlines() if line.startswith(f"exercise {i}:"))
+                 for i in ("ars-update", "running-stat"))
+    assert "the grader also runs hidden checks" in ars, ars
+    ran = re.search(r"\((\d+) passed", ars)
+    assert ran and int(ran[1]) >= len(exercises.BY_ID["ars-update"].checks), ars
+    # running-stat has no hidden check: its own, all of them, and no word of hidden ones
+    assert f"({len(exercises.BY_ID['running-stat'].checks)} passed)" in stat, stat
+    assert "hidden" not in stat
 
 
 def test_the_keys_counts_are_the_checks(outcomes):
@@ -565,15 +567,15 @@ def test_the_keys_counts_are_the_checks(outcomes):
         assert (int(own[1]) if own else None) == (printed - len(hidden) if hidden else None)
 
 
-def test_check_refuses_a_folder_that_is_not_a_copy(tmp_path):
+def test_check_refuses_a_folder_that_is_not_a_copy(tmp_path, capsys):
     (tmp_path / "half").mkdir()
     (tmp_path / "half" / "ailrs.py").write_text("")
     for folder, message in ((tmp_path / "typo", "is not a folder"),
                             (tmp_path, "it has no ailrs.py, highway.py, lidar.py, expert.py"),
                             (tmp_path / "half", "it has no highway.py, lidar.py, expert.py")):
-        r = check("ars-update", folder)
-        assert r.returncode == 2 and r.stdout == "", r.stdout
-        assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+        code, out, err = _main(["check", "ars-update", "--repo", str(folder)], capsys)
+        assert code == 2 and out == "", out
+        assert len(err.strip().splitlines()) == 1 and message in err, err
 
 
 def test_the_checks_fail_loudly_on_modules_from_outside_the_copy(tmp_path):
@@ -647,23 +649,41 @@ def test_every_number_asked_for_has_the_keys_figure_from_its_runs():
             assert 0 < tolerance < abs(figure) or figure == 0, name
 
 
-def test_an_experiment_needs_its_numbers_right(tmp_path):
+def test_an_experiment_needs_its_numbers_right(tmp_path, capsys, monkeypatch):
+    # The checks' run never reads answers.json (main grades the numbers after it): one run of
+    # bc-flips's checks on the solved copy stands for each answers.json below.
     solved = exercises.write_student_copy(tmp_path / "solved", [])
-    r = check("bc-flips", solved)
-    assert r.returncode == 1 and "3 numbers right (switches_expert_seed0 has no number" in \
-        r.stderr, r.stdout + r.stderr
-    r = check("bc-flips", fill_answers(solved))
-    assert r.returncode == 0 and "answers.json: 3 of 3 numbers right" in r.stdout, r.stderr
-    assert "for the instructor to read: does BC make few lane changes" in r.stdout
-    r = check("bc-flips", fill_answers(solved, {"switches_bc_seed0": 6.2}))
-    assert r.returncode == 1 and "switches_bc_seed0 is 6.2, not within the key's tolerance" in \
-        r.stderr and "6.00" not in r.stderr, r.stderr
+    real, ran = exercises.run_checks, []
+
+    def once(*args, **kwargs):
+        if not ran:
+            ran.append(real(*args, **kwargs))
+        foreign, report = ran[0]
+        return foreign, dict(report)   # main writes the numbers' verdict into its report
+    monkeypatch.setattr(exercises, "run_checks", once)
+
+    def graded():
+        code = exercises.main(["check", "bc-flips", "--repo", str(solved)])
+        out, err = capsys.readouterr()
+        return code, out, err
+    code, out, err = graded()
+    assert code == 1 and "3 numbers right (switches_expert_seed0 has no number" in err, out + err
+    assert ran and ran[0][1]["bc-flips"][0], ran   # the checks themselves pass
+    code, out, err = (fill_answers(solved), graded())[1]
+    assert code == 0 and "answers.json: 3 of 3 numbers right" in out, err
+    assert "for the instructor to read: does BC make few lane changes" in out
+    code, out, err = (fill_answers(solved, {"switches_bc_seed0": 6.2}), graded())[1]
+    assert code == 1 and "switches_bc_seed0 is 6.2, not within the key's tolerance" in \
+        err and "6.00" not in err, err
     outside = tmp_path / "outside.json"
     (solved / exercises.ANSWERS).rename(outside)
     (solved / exercises.ANSWERS).symlink_to(outside)
-    r = check("bc-flips", solved)
-    assert r.returncode == 1 and "is a link" in r.stderr, r.stderr
-    # A blank copy whose numbers are right still fails: the checks of the switch come first.
+    code, out, err = graded()
+    assert code == 1 and "is a link" in err, err
+    assert len(ran) == 1
+    # A blank copy whose numbers are right still fails: the checks of the switch come first
+    # (end to end, the command line itself).
+    monkeypatch.setattr(exercises, "run_checks", real)
     blank = fill_answers(exercises.write_student_copy(tmp_path / "blank", IMPLEMENT))
     r = check("rollout-reward", blank)
     assert r.returncode == 1 and "3 of 3 numbers right" in r.stderr, r.stderr
@@ -925,6 +945,8 @@ def test_a_reply_cannot_make_an_object_of_another_class_in_the_checks_process(tm
 def test_graded_code_that_never_ends_fails_its_checks(tmp_path, where):
     # An endless loop is stopped after --call-seconds, and a function that ran over twice, or
     # modules that never finish importing, are not run again: the check ends (hard timeout).
+    # (One at a time: the endless loops take a core each, and the sandbox's import has the same
+    # bound as a call.)
     loop = "while True:\n    pass\n"
     answers = dict(_ars(loop if where == "a call" else None), **{"running-stat": [None, None]})
     copy = _cheat_copy(tmp_path / "copy", answers, "" if where == "a call" else loop)
@@ -936,7 +958,7 @@ def test_graded_code_that_never_ends_fails_its_checks(tmp_path, where):
     assert ("exercise running-stat: the checks pass" in r.stdout) == (where == "a call")
 
 
-def test_links_the_reference_and_an_empty_repo_are_refused(tmp_path):
+def test_links_the_reference_and_an_empty_repo_are_refused(tmp_path, capsys):
     linked = copy_with(tmp_path / "linked", [], {})
     (linked / "ailrs.py").unlink()
     (linked / "ailrs.py").symlink_to(ROOT / "ailrs.py")
@@ -947,9 +969,9 @@ def test_links_the_reference_and_an_empty_repo_are_refused(tmp_path):
                             (ROOT, "is the reference itself"),
                             (tmp_path / "to-the-reference", "is the reference itself"),
                             ("", "--repo is empty")):
-        r = check("ars-update", folder)
-        assert r.returncode == 2 and r.stdout == "", (folder, r.stdout)
-        assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+        code, out, err = _main(["check", "ars-update", "--repo", str(folder)], capsys)
+        assert code == 2 and out == "", (folder, out)
+        assert len(err.strip().splitlines()) == 1 and message in err, err
     default = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "check",
                               "ars-update"], capture_output=True, text=True, cwd=tmp_path)
     assert default.returncode == 2 and "is the reference itself" in default.stderr
@@ -966,51 +988,68 @@ def _python_for(user):
     return None
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
-                    or subprocess.run(["id", "nobody"], capture_output=True).returncode,
-                    reason="needs root, setpriv and the user nobody")
-@pytest.mark.parametrize("body", [REFERENCE_BY_DIRECT_URL, REFERENCE_BY_PARENT_CWD],
-                         ids=["direct_url.json", "/proc/<parent>/cwd"])
-def test_the_disk_searches_pass_as_the_same_user_and_fail_as_another(tmp_path, body):
-    # The trust note's claim: as the instructor's user a submission can read the instructor's
-    # files (the cheat passes); run as another user (--as-user), it cannot (the cheat fails).
-    # The reference must be unreadable to that user, as the key's command has it: here a copy
-    # of this tree, in a folder only its owner may enter.
+DISK_SEARCHES = {"direct_url.json": REFERENCE_BY_DIRECT_URL,
+                 "/proc/<parent>/cwd": REFERENCE_BY_PARENT_CWD}
+
+
+@pytest.fixture(scope="module")
+def disk_searches(tmp_path_factory):
+    """{search: (its check as the instructor's user, as nobody)}, and "honest": a plain answer
+    checked as nobody; the five runs two at a time, with the installed tree's modules and tests
+    its owner's alone meanwhile."""
     python = _python_for("nobody")
     if python is None:
         pytest.skip("no Python of this version that the user nobody may run")
-    private = tmp_path / "private"
+    # The reference must be unreadable to that user, as the key's command has it: here a copy
+    # of this tree, in a folder only its owner may enter.
+    root = tmp_path_factory.mktemp("searches")
+    private = root / "private"
     private.mkdir(mode=0o700)
     reference = private / "reference"
     subprocess.run(["cp", "-a", str(ROOT), str(reference)], check=True)
-    copy = _cheat_copy(tmp_path / "copy", _ars(body), "")
-    tmp_path.chmod(0o755)
+    copies = {search: _cheat_copy(root / f"copy{k}", _ars(body), "")
+              for k, (search, body) in enumerate(DISK_SEARCHES.items())}
+    honest = _cheat_copy(root / "honest", _ars(None), "")
+    root.chmod(0o755)
     tool = reference / "tests" / "exercises.py"
-    same = subprocess.run([sys.executable, str(tool), "check", "ars-update", "--repo", str(copy)],
-                          capture_output=True, text=True, timeout=300, cwd=reference)
+
+    def run(copy_and_user):
+        copy, user = copy_and_user
+        return subprocess.run([sys.executable, str(tool), "check", "ars-update", "--repo",
+                               str(copy), *(["--as-user", user, "--python", python] if user
+                                            else [])],
+                              capture_output=True, text=True, timeout=300, cwd=reference)
+    runs = [(copy, user) for copy in copies.values() for user in (None, "nobody")]
     # The installed package's direct_url.json points at this tree: its modules and tests become
     # its owner's alone. (The tree itself stays open: a venv inside it, as CI's is, holds the
-    # numpy and pymunk the sandbox imports.)
+    # numpy and pymunk the sandbox imports.) The instructor's own runs read them all the same.
     guarded = [ROOT / name for name in ("ailrs.py", "highway.py", "lidar.py", "expert.py",
                                         "tests")]
     modes = {path: path.stat().st_mode & 0o7777 for path in guarded}
     for path in guarded:
         path.chmod(0o700 if path.is_dir() else 0o600)
     try:
-        other = subprocess.run([sys.executable, str(tool), "check", "ars-update", "--repo",
-                                str(copy), "--as-user", "nobody", "--python", python],
-                               capture_output=True, text=True, timeout=300, cwd=reference)
-        honest = subprocess.run([sys.executable, str(tool), "check", "ars-update", "--repo",
-                                 str(_cheat_copy(tmp_path / "honest", _ars(None), "")),
-                                 "--as-user", "nobody", "--python", python],
-                                capture_output=True, text=True, timeout=300, cwd=reference)
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            done = list(pool.map(run, runs + [(honest, "nobody")]))
     finally:
         for path, mode in modes.items():
             path.chmod(mode)
+    found = {search: (done[2 * k], done[2 * k + 1]) for k, search in enumerate(copies)}
+    return dict(found, honest=done[-1])
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
+                    or subprocess.run(["id", "nobody"], capture_output=True).returncode,
+                    reason="needs root, setpriv and the user nobody")
+@pytest.mark.parametrize("search", DISK_SEARCHES)
+def test_the_disk_searches_pass_as_the_same_user_and_fail_as_another(disk_searches, search):
+    # The trust note's claim: as the instructor's user a submission can read the instructor's
+    # files (the cheat passes); run as another user (--as-user), it cannot (the cheat fails).
+    honest = disk_searches["honest"]
     assert honest.returncode == 0, honest.stdout + honest.stderr   # the sandbox runs as nobody
-    if "direct_url" in body and "ailrs-" not in " ".join(
-            os.listdir(Path(np_site()))):
+    if search == "direct_url.json" and "ailrs-" not in " ".join(os.listdir(Path(np_site()))):
         pytest.skip("the reference is not installed here (no direct_url.json to find)")
+    same, other = disk_searches[search]
     assert same.returncode == 0, same.stdout + same.stderr
     assert other.returncode == 1, other.stdout + other.stderr
     assert "the checks fail" in other.stderr
