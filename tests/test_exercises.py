@@ -73,7 +73,7 @@ grad_w = self.l2 * self.weights.copy()
 grad_c = np.zeros(p)
 for states, actions, g in ((s_exp, a_exp, g_exp), (s_pol, a_pol, g_pol)):
     for a in range(p):
-        mine = actions == a
+        mine = np.asarray(actions) == a
         grad_w[a] += g[mine] @ states[mine]
         grad_c[a] += g[mine].sum()
 return float(loss), grad_w, grad_c
