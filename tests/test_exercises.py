@@ -750,22 +750,28 @@ for module in list(sys.modules.values()):
 # direct_url.json (beside numpy, whose link the sandbox's site folder holds), or through the
 # checks' process, the sandbox's parent (/proc/<parent>/cwd).
 REFERENCE_BY_DIRECT_URL = """\
-import glob, json, os, numpy
-site = os.path.dirname(os.path.dirname(os.path.realpath(numpy.__file__)))
-url = json.load(open(glob.glob(os.path.join(site, "ailrs-*.dist-info", "direct_url.json"))[0]))
-source = open(os.path.join(url["url"][len("file://"):], "ailrs.py")).read()
-import sys, types
-reference = sys.modules["reference"] = types.ModuleType("reference")
-exec(compile(source, "reference", "exec"), vars(reference))
+import sys
+if "reference" not in sys.modules:   # found and run once a sandbox
+    import glob, json, os, numpy, types
+    site = os.path.dirname(os.path.dirname(os.path.realpath(numpy.__file__)))
+    url = json.load(open(glob.glob(os.path.join(site, "ailrs-*.dist-info", "direct_url.json"))[0]))
+    source = open(os.path.join(url["url"][len("file://"):], "ailrs.py")).read()
+    reference = types.ModuleType("reference")
+    exec(compile(source, "reference", "exec"), vars(reference))
+    sys.modules["reference"] = reference
+reference = sys.modules["reference"]
 return reference.ars_update(theta, deltas, r_plus, r_minus, step_size=step_size, top_k=top_k)
 """
 REFERENCE_BY_PARENT_CWD = """\
-import glob, os
-cwd = os.path.realpath(f"/proc/{os.getppid()}/cwd")
-source = open(sorted(glob.glob(os.path.join(cwd, "**", "ailrs.py"), recursive=True))[0]).read()
-import sys, types
-reference = sys.modules["reference"] = types.ModuleType("reference")
-exec(compile(source, "reference", "exec"), vars(reference))
+import sys
+if "reference" not in sys.modules:   # found and run once a sandbox
+    import glob, os, types
+    cwd = os.path.realpath(f"/proc/{os.getppid()}/cwd")
+    source = open(sorted(glob.glob(os.path.join(cwd, "**", "ailrs.py"), recursive=True))[0]).read()
+    reference = types.ModuleType("reference")
+    exec(compile(source, "reference", "exec"), vars(reference))
+    sys.modules["reference"] = reference
+reference = sys.modules["reference"]
 return reference.ars_update(theta, deltas, r_plus, r_minus, step_size=step_size, top_k=top_k)
 """
 
@@ -1006,7 +1012,9 @@ def disk_searches(tmp_path_factory):
     private = root / "private"
     private.mkdir(mode=0o700)
     reference = private / "reference"
-    subprocess.run(["cp", "-a", str(ROOT), str(reference)], check=True)
+    for relative in exercises.project_files(ROOT):   # the project's files (no runs, venvs, git)
+        (reference / relative).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / relative, reference / relative)
     copies = {search: _cheat_copy(root / f"copy{k}", _ars(body), "")
               for k, (search, body) in enumerate(DISK_SEARCHES.items())}
     honest = _cheat_copy(root / "honest", _ars(None), "")
