@@ -860,12 +860,14 @@ def run_checks(chosen, repo, verbose=False, user=None, python=None, seconds=CALL
         # No plugin of the environment's (one that reorders or reruns tests, say) joins the
         # checks; the exercises plugin is named on the command line. (It also saves the scan.)
         environment["PYTEST_DISABLE_PLUGIN_AUTOLOAD"] = "1"
-        # Unless pytest's output is shown (--verbose), its tracebacks are not printed: only
-        # the outcome of each test is read, and formatting a failing copy's tracebacks took
-        # most of its check (4 of 5 s for 32 failures).
+        # Unless pytest's output is shown (--verbose), its tracebacks are not printed and its
+        # asserts are not rewritten to explain themselves: only the outcome of each test is
+        # read (an assert passes or fails alike), and formatting a failing copy's tracebacks
+        # took most of its check (4 of 5 s for 32 failures), rewriting the asserts of the
+        # tests' files a third of a second more.
         command = [sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider",
-                   "-p", "exercises", "-c", str(checks / "pytest.ini"),
-                   "--rootdir", str(checks), *([] if verbose else ["--tb=no"]), *nodes]
+                   "-p", "exercises", "-c", str(checks / "pytest.ini"), "--rootdir",
+                   str(checks), *([] if verbose else ["--tb=no", "--assert=plain"]), *nodes]
         result = subprocess.run(command, cwd=checks, env=environment, capture_output=True,
                                 text=True, timeout=1200)
         if verbose and Path(folders["log"]).exists():
