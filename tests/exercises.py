@@ -540,8 +540,9 @@ def third_party_files():
         for requirement in distribution.requires or []:
             if "extra ==" not in requirement:
                 names.append(re.match(r"[A-Za-z0-9._-]+", requirement)[0])
-        for file in distribution.files or []:
-            top = file.parts[0]
+        tops = dict.fromkeys(str(file).replace("\\", "/").split("/")[0]
+                             for file in distribution.files or [])
+        for top in tops:   # (each top-level name once: a distribution lists thousands of files)
             if top in ("..", "__pycache__") or top.endswith((".dist-info", ".pth")):
                 continue
             path = Path(distribution.locate_file(top))
