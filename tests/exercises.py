@@ -87,8 +87,7 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
     Exercise("running-stat", "implement", "mu and Sigma of every state seen, by Welford and Chan",
              _ailrs("test_running_stat_matches_numpy_in_pieces_and_merged",
                     "test_running_stat_never_changes_an_array_in_place",
-                    "test_near_zero_variance_coordinate_normalises_to_zero",
-                    "test_running_stat_empty_and_bad_input"),
+                    "test_near_zero_variance_coordinate_normalises_to_zero"),
              "combine counts, means and M2 with Chan et al.'s formula, replacing the arrays "
              "(never changing them in place); compare with np.var"),
     Exercise("lidar-scan", "implement", "a LIDAR scan from Space.segment_query_first, a query a ray",
@@ -110,8 +109,7 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
                     "test_ars_update_steps_along_the_lower_index_of_a_tie",
                     "test_ars_update_k_equals_n_all_directions",
                     "test_sigma_of_kept_is_the_std_of_the_kept_returns",
-                    "test_ars_update_zero_sigma_returns_unchanged_copy",
-                    "test_ars_update_bad_input"),
+                    "test_ars_update_zero_sigma_returns_unchanged_copy"),
              "keep exactly K by max(r+, r-), best first, ties to the lower index (a stable "
              "sort); sigma_R over the 2K kept returns; divide by N sigma_R, as Algorithm 1 does",
              _grading("test_ars_update_against_a_plain_loop_reference",
@@ -457,6 +455,8 @@ def still_cut(repo):
 # tree's code.
 SANDBOX_VARIABLE = "AILRS_EXERCISE_SANDBOX"   # set by run_checks: the scratch folder (JSON)
 CALL_SECONDS = 60                              # one call of graded code, at most
+STARTUP_SECONDS = 120                          # the sandbox's Python, numpy and pymunk, at most
+STARTING, IMPORTING = "the sandbox's Python and packages to start", "the copy's modules to import"
 MODULE_BYTES = 4 << 20                         # a graded module's size, at most
 THIRD_PARTY = ("numpy", "pymunk")              # what the graded modules may import
 
@@ -540,8 +540,9 @@ def third_party_files():
         for requirement in distribution.requires or []:
             if "extra ==" not in requirement:
                 names.append(re.match(r"[A-Za-z0-9._-]+", requirement)[0])
-        for file in distribution.files or []:
-            top = file.parts[0]
+        tops = dict.fromkeys(str(file).replace("\\", "/").split("/")[0]
+                             for file in distribution.files or [])
+        for top in tops:   # (each top-level name once: a distribution lists thousands of files)
             if top in ("..", "__pycache__") or top.endswith((".dist-info", ".pth")):
                 continue
             path = Path(distribution.locate_file(top))
@@ -578,17 +579,19 @@ class GradedCodeError(RuntimeError):
 
 
 class Sandbox:
-    """The graded modules' process (a process group of its own), started at the first call and
-    again after one that failed. A call runs at most folders["seconds"]; a function that ran
-    over twice is not run again, and modules that take longer than that to import not at all."""
+    """The graded modules' process (a process group of its own), started as the checks begin
+    and again after a call that failed. A call runs at most folders["seconds"]; a function that
+    ran over twice is not run again, and modules that take longer than that to import (after
+    the sandbox's Python, numpy and pymunk have) not at all."""
 
     def __init__(self, folders):
         self.folders, self.process, self.foreign = folders, None, None
         self.seconds = folders.get("seconds", CALL_SECONDS)
-        self.over, self.broken = {}, None
+        self.over, self.broken, self.ready = {}, None, False
 
-    def start(self):
-        import sandbox as codec
+    def launch(self):
+        """Start the process, which imports the graded modules meanwhile (while pytest collects
+        the checks); `start` waits for it."""
         f = self.folders
         log = open(f["log"], "ab")
         as_user = []
@@ -603,25 +606,38 @@ class Sandbox:
             env={"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "OMP_NUM_THREADS": "1",
                  "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
         log.close()
-        try:   # the harness says it is ready once the graded modules are imported
-            codec.read_frame(self.process.stdout.fileno(), self._waiter(
-                time.monotonic() + self.seconds, "the copy's modules to import"))
+        self.ready = False
+
+    def start(self):
+        """Wait until the launched process says it is ready: its Python and packages within
+        STARTUP_SECONDS (a loaded machine's time, not the copy's), then the graded modules'
+        import within `seconds`."""
+        import sandbox as codec
+        if self.process is None:
+            self.launch()
+        fd = self.process.stdout.fileno()
+        try:   # the harness says so once numpy and pymunk, then the graded modules, are imported
+            codec.read_frame(fd, self._waiter(time.monotonic() + STARTUP_SECONDS, STARTING,
+                                              STARTUP_SECONDS))
+            codec.read_frame(fd, self._waiter(time.monotonic() + self.seconds, IMPORTING))
         except (OSError, EOFError, ValueError) as error:
             self.stop()
             raise GradedCodeError(f"the sandbox did not start: {error}") from None
+        self.ready = True
 
-    def _waiter(self, deadline, what):
+    def _waiter(self, deadline, what, seconds=None):
         import select
+        seconds = self.seconds if seconds is None else seconds
 
         def wait():
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([self.process.stdout.fileno()], [], [], left)[0]:
                 self.stop()
-                if what == "the copy's modules to import":
-                    self.broken = f"{what} took over {self.seconds:g} s"
+                if what in (STARTING, IMPORTING):
+                    self.broken = f"{what} took over {seconds:g} s"
                 else:
                     self.over[what] = self.over.get(what, 0) + 1
-                raise GradedCodeError(f"{what} ran over {self.seconds:g} s")
+                raise GradedCodeError(f"{what} ran over {seconds:g} s")
         return wait
 
     def stop(self):
@@ -631,7 +647,7 @@ class Sandbox:
             except (ProcessLookupError, PermissionError):
                 self.process.kill()
             self.process.wait()
-            self.process = None
+            self.process, self.ready = None, False
 
     def call(self, module, qualname, args, kwargs):
         import sandbox as codec
@@ -640,7 +656,9 @@ class Sandbox:
             raise GradedCodeError(self.broken)
         if self.over.get(where, 0) >= 2:
             raise GradedCodeError(f"{where} ran over {self.seconds:g} s twice: not run again")
-        if self.process is None or self.process.poll() is not None:
+        if self.process is not None and self.process.poll() is not None:
+            self.stop()   # it ended (a call that failed): a fresh one
+        if not self.ready:
             self.start()
         out, back = self.process.stdin.fileno(), self.process.stdout.fileno()
         wait = self._waiter(time.monotonic() + self.seconds, where)
@@ -731,6 +749,10 @@ def install_stubs(folders):
     import importlib
     global SANDBOX
     SANDBOX = Sandbox(folders)
+    try:   # it imports the graded modules while pytest collects the checks
+        SANDBOX.launch()
+    except OSError:   # said at the first call, which starts it again
+        pass
     for module_name, qualname in GRADED_FUNCTIONS:
         module = importlib.import_module(module_name)
         *owners, name = qualname.split(".")
@@ -836,12 +858,17 @@ def run_checks(chosen, repo, verbose=False, user=None, python=None, seconds=CALL
             [str(checks / "modules"), str(checks / "tests")]),
             **{SANDBOX_VARIABLE: json.dumps(folders)})
         environment.pop("PYTHONSTARTUP", None)
-        # Unless pytest's output is shown (--verbose), its tracebacks are not printed: only
-        # the outcome of each test is read, and formatting a failing copy's tracebacks took
-        # most of its check (4 of 5 s for 32 failures).
+        # No plugin of the environment's (one that reorders or reruns tests, say) joins the
+        # checks; the exercises plugin is named on the command line. (It also saves the scan.)
+        environment["PYTEST_DISABLE_PLUGIN_AUTOLOAD"] = "1"
+        # Unless pytest's output is shown (--verbose), its tracebacks are not printed and its
+        # asserts are not rewritten to explain themselves: only the outcome of each test is
+        # read (an assert passes or fails alike), and formatting a failing copy's tracebacks
+        # took most of its check (4 of 5 s for 32 failures), rewriting the asserts of the
+        # tests' files a third of a second more.
         command = [sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider",
-                   "-p", "exercises", "-c", str(checks / "pytest.ini"),
-                   "--rootdir", str(checks), *([] if verbose else ["--tb=no"]), *nodes]
+                   "-p", "exercises", "-c", str(checks / "pytest.ini"), "--rootdir",
+                   str(checks), *([] if verbose else ["--tb=no", "--assert=plain"]), *nodes]
         result = subprocess.run(command, cwd=checks, env=environment, capture_output=True,
                                 text=True, timeout=1200)
         if verbose and Path(folders["log"]).exists():

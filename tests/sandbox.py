@@ -24,6 +24,7 @@ import types
 
 MODULES = ("ailrs", "highway", "lidar", "expert")
 OBJECT_MODULES = MODULES + ("toy_env",)   # objects of these classes travel as their state
+PACKAGES = ("numpy", "pymunk")            # imported first, before the graded modules
 
 
 # ------------------------------------------------------------------ frames
@@ -277,14 +278,30 @@ def _space(index, shapes, spaces):
     return space
 
 
+_FOUND_IN_GRADED = {}   # a module's file -> (device, inode) of it when it was found in GRADED
+
+
 def _foreign(graded):
-    """(name, file) of a graded module imported from outside `graded`, or None."""
+    """(name, file) of a graded module imported from outside `graded`, or None. A file found
+    there is looked up again (its real path) only when what it names changes (os.stat follows a
+    link put in its place): one stat a module a call, not a walk of the path."""
     for name in MODULES:
         module = sys.modules.get(name)
         if module is not None:
             file = getattr(module, "__file__", None)
-            if not file or os.path.dirname(os.path.realpath(file)) != graded:
+            if not file:
                 return [name, str(file)]
+            try:
+                info = os.stat(file)
+                identity = (info.st_dev, info.st_ino)
+            except OSError:
+                identity = None
+            if identity is not None and _FOUND_IN_GRADED.get(file) == identity:
+                continue
+            if os.path.dirname(os.path.realpath(file)) != graded:
+                return [name, str(file)]
+            if identity is not None:
+                _FOUND_IN_GRADED[file] = identity
     return None
 
 
@@ -359,6 +376,12 @@ def main(graded, helpers, site):
     here = os.path.dirname(os.path.abspath(__file__))
     sys.path[:] = [graded, helpers, site] + [p for p in sys.path if os.path.abspath(p) != here]
     graded = os.path.realpath(graded)
+    for name in PACKAGES:   # not the copy's code: the grader gives their import its own bound
+        try:
+            importlib.import_module(name)
+        except Exception:
+            pass
+    write_frame(reply_fd, {"started": True}, [])
     for name in MODULES:   # a module that fails to import says so at each call instead
         try:
             importlib.import_module(name)
