@@ -514,8 +514,6 @@ class HighwayBatch:
         self.np_random = [np.random.default_rng() for _ in range(self.size)]
 
         B, n = self.size, self.n_vehicles + 1
-        self._index = np.arange(n)
-        self._episodes = np.arange(B)
         self.x = np.zeros((B, n))                          # m along the road
         self.y = np.zeros((B, n))                          # m across it
         self.v = np.zeros((B, n))                          # m/s
@@ -695,7 +693,7 @@ class HighwayBatch:
         """Phase 2, the other drivers: traffic that left the window comes back, every vehicle
         finds its leader (IDM follows it), and MOBIL picks lane changes once a second."""
         self._recycle_traffic(active)
-        self._find_leaders(None if active.all() else np.flatnonzero(active))
+        self._find_leaders(slice(None) if active.all() else np.flatnonzero(active))
         self._traffic_lane_changes(active & (self.steps % self.mobil_every == 0))
 
     def _recycle_traffic(self, active):
@@ -725,22 +723,15 @@ class HighwayBatch:
                 # No free lane: the vehicle stays where it is and is tried again next step.
             self.y[b] = self._lateral_position(b)
 
-    def _find_leaders(self, episodes=None):
-        """Each vehicle's leader in `episodes` (None: all), the nearest vehicle ahead in one of its
-        lanes (O(n²) in numpy): at each decision step and when a lane change starts or ends (in
-        between, occupancy does not change and IDM keeps every vehicle behind its leader)."""
-        if episodes is not None and len(episodes) == 0:
-            return
-        everyone = episodes is None or len(episodes) == self.size
-        occ = self._occupancy() if everyone else self._occupancy(episodes)
-        x = self.x if everyone else self.x[episodes]
+    def _find_leaders(self, episodes=slice(None)):
+        """Each vehicle's leader in `episodes` (default all), the nearest vehicle ahead in one of
+        its lanes (O(n²) in numpy): at each decision step and when a lane change starts or ends
+        (in between, occupancy does not change and IDM keeps every vehicle behind its leader)."""
+        occ, x = self._occupancy(episodes), self.x[episodes]
         dx = x[:, None, :] - x[:, :, None]  # dx[b, i, j] = x_j − x_i
         dx[((occ[:, None, :] & occ[:, :, None]) == 0) | (dx <= 0.0)] = np.inf
-        lead, has_lead = np.argmin(dx, axis=2), np.isfinite(dx.min(axis=2))
-        if everyone:
-            self._lead, self._has_lead = lead, has_lead
-        else:
-            self._lead[episodes], self._has_lead[episodes] = lead, has_lead
+        self._lead[episodes] = np.argmin(dx, axis=2)
+        self._has_lead[episodes] = np.isfinite(dx.min(axis=2))
 
     def _occupancy(self, episodes=slice(None)):
         """Bit mask of the lanes each vehicle occupies, in `episodes` (default all): its
@@ -763,8 +754,7 @@ class HighwayBatch:
                                     direction, acc_now)
                          for direction in (-1, +1)], axis=1)   # (B', 2, n): right, left
         side = np.argmax(gain, axis=1)  # 0 right, 1 left; ties go right (keep-right habit)
-        # MOBIL's incentive criterion on the better side: its gain exceeds Δa_th = MOBIL_GAIN.
-        start = gain[np.arange(len(episodes))[:, None], side, self._index] > MOBIL_GAIN
+        start = gain.max(axis=1) > MOBIL_GAIN   # MOBIL's incentive criterion on the better side
         self.lane_to[episodes] = np.where(start, lane + 2 * side - 1, self.lane_to[episodes])
         self.lane_change_progress[episodes] = np.where(start, 0.0,
                                                        self.lane_change_progress[episodes])
@@ -820,16 +810,11 @@ class HighwayBatch:
         self.y = np.where(frozen, self.y, self._lateral_position())
         self.time = np.where(running, self.time + dt, self.time)
 
-    def _leader_gaps(self, episodes=None):
+    def _leader_gaps(self, episodes=slice(None)):
         """Bumper gap to (inf: none) and speed of each vehicle's leader, in `episodes` or all."""
-        if episodes is None:
-            x, v, lead, has_lead, b = self.x, self.v, self._lead, self._has_lead, self._episodes
-        else:
-            x, v = self.x[episodes], self.v[episodes]
-            lead, has_lead = self._lead[episodes], self._has_lead[episodes]
-            b = np.arange(len(episodes))
-        b = b[:, None]
-        gap = np.where(has_lead, x[b, lead] - x - CAR_LENGTH, np.inf)
+        x, v, lead = self.x[episodes], self.v[episodes], self._lead[episodes]
+        b = np.arange(len(x))[:, None]
+        gap = np.where(self._has_lead[episodes], x[b, lead] - x - CAR_LENGTH, np.inf)
         return gap, v[b, lead]
 
     def _lateral_position(self, episodes=slice(None)):
