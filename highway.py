@@ -426,10 +426,7 @@ def paper_reward(v, v_min, v_max, active, change_decided, violation, passed, col
              "reward_overtake": 0.5 * passed,
              "reward_violation": np.where(violation, -0.1, 0.0),
              "reward_collision": np.where(collided, -10.0, 0.0)}
-    reward = np.zeros(len(v))
-    for key in REWARD_TERMS:    # in this order, as a plain sum of the terms would add them
-        reward = reward + terms[key]
-    return reward, terms
+    return sum(terms[key] for key in REWARD_TERMS), terms   # added in REWARD_TERMS' order
 
 
 def observation_extras(x, v, occupancy, lane, lanes, lidar_range, v_max):
@@ -653,24 +650,16 @@ class HighwayBatch:
         """Phase 1, the paper's decision: each ego's ADAS command changes its set-speed or starts,
         continues or aborts a lane change. Returns the (B,) masks of the LEFT/RIGHT decisions
         that are lane changes and of those that are violations (towards a road edge)."""
-        c = self.config
+        step = self.config["speed_step_kmh"] * KMH
         set_speed = self.set_speed   # a view: writing to it sets the egos' set-speeds
-        faster = active & (actions == ACCELERATE)
-        if faster.any():
-            set_speed[faster] = np.minimum(set_speed[faster] + c["speed_step_kmh"] * KMH,
-                                           self.v_max)
-        slower = active & (actions == DECELERATE)
-        if slower.any():
-            set_speed[slower] = np.maximum(set_speed[slower] - c["speed_step_kmh"] * KMH,
-                                           self.v_min)
+        faster, slower = active & (actions == ACCELERATE), active & (actions == DECELERATE)
+        set_speed[faster] = np.minimum(set_speed[faster] + step, self.v_max)
+        set_speed[slower] = np.maximum(set_speed[slower] - step, self.v_min)
         commands = active & (actions >= LEFT)   # LEFT or RIGHT
-        change_decided = np.zeros(self.size, dtype=bool)   # LEFT/RIGHT, accepted
-        violation = np.zeros(self.size, dtype=bool)        # LEFT/RIGHT towards a road edge
-        if commands.any():
-            accepted = self._command_lane_changes(commands, np.where(actions == LEFT, 1, -1))
-            change_decided, violation = commands & accepted, commands & ~accepted
-            self.counters["lane_change_decisions"] += change_decided
-            self.counters["violations"] += violation
+        accepted = self._command_lane_changes(commands, np.where(actions == LEFT, 1, -1))
+        change_decided, violation = commands & accepted, commands & ~accepted
+        self.counters["lane_change_decisions"] += change_decided
+        self.counters["violations"] += violation
         return change_decided, violation
 
     def _command_lane_changes(self, commands, direction):
@@ -890,8 +879,33 @@ class HighwayBatch:
         return {key: value[b].item() for key, value in info.items()}
 
     def render(self, b=0):
-        """A top-down text picture of episode b (`render_ansi`), or None without render_mode."""
-        return render_ansi(self, b) if self.render_mode == "ansi" else None
+        """A top-down text picture of episode b, or None without render_mode: lanes as rows
+        (leftmost on top), 2 m a character, 40 m behind to 100 m ahead of the ego: ``E`` the
+        ego, ``#`` the others, ``=`` the guard rails."""
+        if self.render_mode != "ansi":
+            return None
+        if not self._ever_reset[b]:
+            raise RuntimeError("call reset() before render()")
+        metres_per_char, behind, ahead = 2.0, 40.0, 100.0
+        width = int((behind + ahead) / metres_per_char)
+        rows = [[" "] * width for _ in range(self.lanes)]
+        x, y = self.x[b], self.y[b]
+        for i in range(len(x) - 1, -1, -1):  # the ego last, on top
+            rel = x[i] - x[0]
+            if not -behind <= rel < ahead:
+                continue
+            lane = int(np.clip(y[i] // self.lane_width, 0, self.lanes - 1))
+            col0 = int((rel - CAR_LENGTH / 2 + behind) / metres_per_char)
+            for col in range(max(col0, 0), min(col0 + 3, width)):
+                rows[self.lanes - 1 - lane][col] = "E" if i == 0 else "#"
+        rail = "=" * (width + 2)
+        lines = [rail] + ["|" + "".join(r) + "|" for r in rows] + [rail]
+        c = {key: value[b] for key, value in self.counters.items()}
+        lines.append(f"t {self.time[b]:5.1f} s  speed {self.v[b, 0] / KMH:5.1f} km/h "
+                     f"(set {self.set_speed[b] / KMH:5.1f})  lane {self._ego_lanes()[b]}  "
+                     f"lane changes {c['lane_changes']}  overtakes {c['overtakes']}  "
+                     f"violations {c['violations']}" + ("  COLLISION" if c["collision"] else ""))
+        return "\n".join(lines)
 
     def close(self):
         pass
@@ -900,35 +914,6 @@ class HighwayBatch:
         # Pickling keeps the configuration, not the episodes: the copy must be reset first
         # (pymunk spaces are not copied bit-exactly; rebuilding keeps runs deterministic).
         return functools.partial(HighwayBatch, self.size, self.render_mode, **self.config), ()
-
-
-# ---------- Rendering: a batch's episode as text (``render_mode="ansi"``)
-def render_ansi(batch, b):
-    """A top-down text picture of episode b of `batch`, lanes as rows (leftmost on top), 2 m a
-    character, 40 m behind to 100 m ahead of the ego: ``E`` the ego, ``#`` the others, ``=``
-    the guard rails."""
-    if not batch._ever_reset[b]:
-        raise RuntimeError("call reset() before render()")
-    metres_per_char, behind, ahead = 2.0, 40.0, 100.0
-    width = int((behind + ahead) / metres_per_char)
-    rows = [[" "] * width for _ in range(batch.lanes)]
-    x, y = batch.x[b], batch.y[b]
-    for i in range(len(x) - 1, -1, -1):  # the ego last, on top
-        rel = x[i] - x[0]
-        if not -behind <= rel < ahead:
-            continue
-        lane = int(np.clip(y[i] // batch.lane_width, 0, batch.lanes - 1))
-        col0 = int((rel - CAR_LENGTH / 2 + behind) / metres_per_char)
-        for col in range(max(col0, 0), min(col0 + 3, width)):
-            rows[batch.lanes - 1 - lane][col] = "E" if i == 0 else "#"
-    rail = "=" * (width + 2)
-    lines = [rail] + ["|" + "".join(r) + "|" for r in rows] + [rail]
-    c = {key: value[b] for key, value in batch.counters.items()}
-    lines.append(f"t {batch.time[b]:5.1f} s  speed {batch.v[b, 0] / KMH:5.1f} km/h "
-                 f"(set {batch.set_speed[b] / KMH:5.1f})  lane {batch._ego_lanes()[b]}  "
-                 f"lane changes {c['lane_changes']}  overtakes {c['overtakes']}  "
-                 f"violations {c['violations']}" + ("  COLLISION" if c["collision"] else ""))
-    return "\n".join(lines)
 
 
 class PymunkWorld:
@@ -955,10 +940,8 @@ class PymunkWorld:
                 space.add(rail)
             bodies, shapes = [], []
             for i in range(self.n_bodies):
-                if i == 0:
-                    body = pymunk.Body(1.0, math.inf)
-                else:
-                    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+                body = (pymunk.Body(1.0, math.inf) if i == 0
+                        else pymunk.Body(body_type=pymunk.Body.KINEMATIC))
                 shape = pymunk.Poly.create_box(body, (CAR_LENGTH, CAR_WIDTH))
                 shape.filter = pymunk.ShapeFilter(categories=CAT_EGO if i == 0 else CAT_VEHICLE)
                 shape.collision_type = CAT_EGO if i == 0 else CAT_VEHICLE
@@ -1268,10 +1251,6 @@ class Terminated(KeyboardInterrupt):
     def __init__(self, signum=signal.SIGTERM):
         super().__init__(int(signum))
         self.signum = int(signum)
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated(signum)
 
 
 def run_command_line(prog, main, argv=None):

@@ -304,7 +304,9 @@ def _signals_child(mode):
     import highway
     from expert import Expert, record
     if mode == "group-sigterm":
-        signal.signal(signal.SIGTERM, highway._raise_terminated)
+        def terminate(signum, frame):
+            raise highway.Terminated(signum)
+        signal.signal(signal.SIGTERM, terminate)
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung stop: where it hangs
     stops = (ailrs.WorkerDied,) if mode == "worker-kill" else (KeyboardInterrupt,)
     config = ailrs.Config()
