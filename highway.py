@@ -1103,31 +1103,22 @@ def _gymnasium_classes():
         return (spaces.Box(0.0, 1.0, env.observation_space.shape, np.float32),
                 spaces.Discrete(env.action_space.n))
 
-    class HighwayEnv(gymnasium.Env):
-        """`Highway` as a gymnasium.Env (see `gymnasium_env`)."""
+    class HighwayEnv(Highway, gymnasium.Env):
+        """`Highway` with gymnasium's spaces, as a gymnasium.Env (see `gymnasium_env`)."""
 
         metadata = {"render_modes": ["ansi"], "render_fps": DEFAULTS["decision_hz"]}
+        np_random = gymnasium.Env.np_random   # gymnasium's, with its setter; see reset
 
         def __init__(self, render_mode=None, **config):
-            self.highway = Highway(render_mode=render_mode, **config)
-            self.render_mode, self.config = render_mode, self.highway.config
+            super().__init__(render_mode=render_mode, **config)
             self.metadata = dict(self.metadata, render_fps=self.config["decision_hz"])
-            self.observation_space, self.action_space = single_spaces(self.highway)
+            self.observation_space, self.action_space = single_spaces(self)
 
         def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            obs, info = self.highway.reset(seed=seed, options=options)
-            self._np_random = self.highway.np_random     # the generator the episode draws from
+            gymnasium.Env.reset(self, seed=seed)
+            obs, info = Highway.reset(self, seed=seed, options=options)
+            self._np_random = self.batch.np_random[0]   # the generator the episode draws from
             return obs, info
-
-        def step(self, action):
-            return self.highway.step(action)
-
-        def render(self):
-            return self.highway.render()
-
-        def batch_of(self, size):
-            return self.highway.batch_of(size)
 
         def __reduce__(self):   # as Highway's: the configuration, not the episode
             return functools.partial(gymnasium_env, self.render_mode, **self.config), ()
