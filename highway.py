@@ -335,14 +335,11 @@ class Box(_Space):
 
 
 def _as_action(action, n):
-    """``action`` as a plain int if it is a whole number in [0, n), else None."""
-    if isinstance(action, (bool, np.bool_)):
-        return None
+    """``action`` (an int, a numpy integer or an integer array of shape ()) as a plain int if it
+    is a whole number in [0, n), else None."""
     if isinstance(action, np.ndarray) and action.shape == () and action.dtype.kind in "iu":
         action = action.item()
-    if isinstance(action, (int, np.integer)) and 0 <= action < n:
-        return int(action)
-    return None
+    return int(action) if number_in(int, 0, n - 1).accepts(action) else None
 
 
 def _checked_actions(actions, active):
@@ -757,8 +754,6 @@ class HighwayBatch:
         running = active.copy()     # not yet touched another vehicle in this decision step
         for substep in range(self.substeps):
             self._physics_substep(running)
-            # pymunk needs the poses where a collision may begin and, after the last substep,
-            # for the LIDAR (see `_sync_needed`).
             synced = np.flatnonzero(running & self._sync_needed(substep == self.substeps - 1))
             self.world.sync(synced, self.x, self.y, self.heading)
             if self.world.touched.any():     # pymunk saw an ego touch another vehicle
@@ -1067,8 +1062,7 @@ def register_gymnasium():
         register(GYMNASIUM_ID, entry_point="highway:gymnasium_env", vector_entry_point=vector)
 
 
-# The one thing this module does at import, as env packages do (highway-env, ale-py); only
-# where gymnasium is imported already, so that the main job never pays for it.
+# The one thing this module does at import, as env packages do (highway-env, ale-py).
 if "gymnasium" in sys.modules:
     register_gymnasium()
 
