@@ -129,15 +129,10 @@ class Lidar:
 # ------------------------------------------------------------------ pymunk's C library
 def chipmunk_segment_query():
     """chipmunk's ``cpSpaceSegmentQueryFirst`` and a result struct to reuse, through pymunk's
-    private cffi module, or None where this pymunk does not offer them.
-
-    The only call into pymunk's internals in this project. pymunk 7.4 (the version setup.cfg
-    installs) has it; another pymunk may not, and then `Lidar.scan_many` scans with
-    `scan_reference`, through the public ``Space.segment_query_first``: the same C query, the
-    same readings up to the rounding of the rays' end points, slower (a batch of highway
-    episodes steps at about 1.6 to 1.9 times the time). ``Space._space``, the C pointer
-    `scan_many` passes, comes with the same module.
-    """
+    private cffi module (``Space._space``, the C pointer `scan_many` passes, comes with it), or
+    None where this pymunk lacks them (7.4, setup.cfg's, has them). Without them `scan_many`
+    scans with `scan_reference`: the same readings up to the rounding of the rays' end points,
+    slower (a batch of highway episodes steps at about 1.6 to 1.9 times the time)."""
     try:
         from pymunk._chipmunk_cffi import ffi, lib
         return lib.cpSpaceSegmentQueryFirst, ffi.new("cpSegmentQueryInfo *")
