@@ -571,12 +571,10 @@ class HighwayBatch:
         if unknown:
             raise ValueError(f"unknown reset options {unknown!r:.100}; allowed: {allowed}")
         c = self.config
-        ego_lane = options.get("ego_lane")
+        lane = options.get("ego_lane")
+        ego_lane = int(rng.integers(self.lanes)) if lane is None else _as_action(lane, self.lanes)
         if ego_lane is None:
-            ego_lane = int(rng.integers(self.lanes))
-        elif _as_action(ego_lane, self.lanes) is None:
-            raise ValueError(f"ego_lane must be a lane in 0..{self.lanes - 1}, got {ego_lane!r}")
-        ego_lane = int(ego_lane)
+            raise ValueError(f"ego_lane must be a lane in 0..{self.lanes - 1}, got {lane!r}")
         ego_speed = options.get("ego_speed_kmh", c["start_speed_kmh"])
         number_in(float, c["speed_min_kmh"], c["speed_max_kmh"]).check("ego_speed_kmh", ego_speed)
 
