@@ -968,8 +968,6 @@ class PymunkWorld:
     def sync(self, episodes, x, y, heading):
         """Copy the poses (x, y, heading: (B, vehicles + 1) arrays) into the spaces of
         `episodes`, then step each."""
-        if len(episodes) == 0:
-            return
         n = self.n_bodies
         self._pose[:, :n, self._col_x] = x
         self._pose[:, :n, self._col_x + 1] = y
