@@ -335,14 +335,11 @@ class Box(_Space):
 
 
 def _as_action(action, n):
-    """``action`` as a plain int if it is a whole number in [0, n), else None."""
-    if isinstance(action, (bool, np.bool_)):
-        return None
+    """``action`` (an int, a numpy integer or an integer array of shape ()) as a plain int if it
+    is a whole number in [0, n), else None."""
     if isinstance(action, np.ndarray) and action.shape == () and action.dtype.kind in "iu":
         action = action.item()
-    if isinstance(action, (int, np.integer)) and 0 <= action < n:
-        return int(action)
-    return None
+    return int(action) if number_in(int, 0, n - 1).accepts(action) else None
 
 
 def _checked_actions(actions, active):
@@ -426,10 +423,7 @@ def paper_reward(v, v_min, v_max, active, change_decided, violation, passed, col
              "reward_overtake": 0.5 * passed,
              "reward_violation": np.where(violation, -0.1, 0.0),
              "reward_collision": np.where(collided, -10.0, 0.0)}
-    reward = np.zeros(len(v))
-    for key in REWARD_TERMS:    # in this order, as a plain sum of the terms would add them
-        reward = reward + terms[key]
-    return reward, terms
+    return sum(terms[key] for key in REWARD_TERMS), terms   # added in REWARD_TERMS' order
 
 
 def observation_extras(x, v, occupancy, lane, lanes, lidar_range, v_max):
@@ -514,8 +508,6 @@ class HighwayBatch:
         self.np_random = [np.random.default_rng() for _ in range(self.size)]
 
         B, n = self.size, self.n_vehicles + 1
-        self._index = np.arange(n)
-        self._episodes = np.arange(B)
         self.x = np.zeros((B, n))                          # m along the road
         self.y = np.zeros((B, n))                          # m across it
         self.v = np.zeros((B, n))                          # m/s
@@ -579,12 +571,10 @@ class HighwayBatch:
         if unknown:
             raise ValueError(f"unknown reset options {unknown!r:.100}; allowed: {allowed}")
         c = self.config
-        ego_lane = options.get("ego_lane")
+        lane = options.get("ego_lane")
+        ego_lane = int(rng.integers(self.lanes)) if lane is None else _as_action(lane, self.lanes)
         if ego_lane is None:
-            ego_lane = int(rng.integers(self.lanes))
-        elif _as_action(ego_lane, self.lanes) is None:
-            raise ValueError(f"ego_lane must be a lane in 0..{self.lanes - 1}, got {ego_lane!r}")
-        ego_lane = int(ego_lane)
+            raise ValueError(f"ego_lane must be a lane in 0..{self.lanes - 1}, got {lane!r}")
         ego_speed = options.get("ego_speed_kmh", c["start_speed_kmh"])
         number_in(float, c["speed_min_kmh"], c["speed_max_kmh"]).check("ego_speed_kmh", ego_speed)
 
@@ -655,24 +645,16 @@ class HighwayBatch:
         """Phase 1, the paper's decision: each ego's ADAS command changes its set-speed or starts,
         continues or aborts a lane change. Returns the (B,) masks of the LEFT/RIGHT decisions
         that are lane changes and of those that are violations (towards a road edge)."""
-        c = self.config
+        step = self.config["speed_step_kmh"] * KMH
         set_speed = self.set_speed   # a view: writing to it sets the egos' set-speeds
-        faster = active & (actions == ACCELERATE)
-        if faster.any():
-            set_speed[faster] = np.minimum(set_speed[faster] + c["speed_step_kmh"] * KMH,
-                                           self.v_max)
-        slower = active & (actions == DECELERATE)
-        if slower.any():
-            set_speed[slower] = np.maximum(set_speed[slower] - c["speed_step_kmh"] * KMH,
-                                           self.v_min)
+        faster, slower = active & (actions == ACCELERATE), active & (actions == DECELERATE)
+        set_speed[faster] = np.minimum(set_speed[faster] + step, self.v_max)
+        set_speed[slower] = np.maximum(set_speed[slower] - step, self.v_min)
         commands = active & (actions >= LEFT)   # LEFT or RIGHT
-        change_decided = np.zeros(self.size, dtype=bool)   # LEFT/RIGHT, accepted
-        violation = np.zeros(self.size, dtype=bool)        # LEFT/RIGHT towards a road edge
-        if commands.any():
-            accepted = self._command_lane_changes(commands, np.where(actions == LEFT, 1, -1))
-            change_decided, violation = commands & accepted, commands & ~accepted
-            self.counters["lane_change_decisions"] += change_decided
-            self.counters["violations"] += violation
+        accepted = self._command_lane_changes(commands, np.where(actions == LEFT, 1, -1))
+        change_decided, violation = commands & accepted, commands & ~accepted
+        self.counters["lane_change_decisions"] += change_decided
+        self.counters["violations"] += violation
         return change_decided, violation
 
     def _command_lane_changes(self, commands, direction):
@@ -695,7 +677,7 @@ class HighwayBatch:
         """Phase 2, the other drivers: traffic that left the window comes back, every vehicle
         finds its leader (IDM follows it), and MOBIL picks lane changes once a second."""
         self._recycle_traffic(active)
-        self._find_leaders(None if active.all() else np.flatnonzero(active))
+        self._find_leaders(slice(None) if active.all() else np.flatnonzero(active))
         self._traffic_lane_changes(active & (self.steps % self.mobil_every == 0))
 
     def _recycle_traffic(self, active):
@@ -725,22 +707,15 @@ class HighwayBatch:
                 # No free lane: the vehicle stays where it is and is tried again next step.
             self.y[b] = self._lateral_position(b)
 
-    def _find_leaders(self, episodes=None):
-        """Each vehicle's leader in `episodes` (None: all), the nearest vehicle ahead in one of its
-        lanes (O(n²) in numpy): at each decision step and when a lane change starts or ends (in
-        between, occupancy does not change and IDM keeps every vehicle behind its leader)."""
-        if episodes is not None and len(episodes) == 0:
-            return
-        everyone = episodes is None or len(episodes) == self.size
-        occ = self._occupancy() if everyone else self._occupancy(episodes)
-        x = self.x if everyone else self.x[episodes]
+    def _find_leaders(self, episodes=slice(None)):
+        """Each vehicle's leader in `episodes` (default all), the nearest vehicle ahead in one of
+        its lanes (O(n²) in numpy): at each decision step and when a lane change starts or ends
+        (in between, occupancy does not change and IDM keeps every vehicle behind its leader)."""
+        occ, x = self._occupancy(episodes), self.x[episodes]
         dx = x[:, None, :] - x[:, :, None]  # dx[b, i, j] = x_j − x_i
         dx[((occ[:, None, :] & occ[:, :, None]) == 0) | (dx <= 0.0)] = np.inf
-        lead, has_lead = np.argmin(dx, axis=2), np.isfinite(dx.min(axis=2))
-        if everyone:
-            self._lead, self._has_lead = lead, has_lead
-        else:
-            self._lead[episodes], self._has_lead[episodes] = lead, has_lead
+        self._lead[episodes] = np.argmin(dx, axis=2)
+        self._has_lead[episodes] = np.isfinite(dx.min(axis=2))
 
     def _occupancy(self, episodes=slice(None)):
         """Bit mask of the lanes each vehicle occupies, in `episodes` (default all): its
@@ -763,8 +738,7 @@ class HighwayBatch:
                                     direction, acc_now)
                          for direction in (-1, +1)], axis=1)   # (B', 2, n): right, left
         side = np.argmax(gain, axis=1)  # 0 right, 1 left; ties go right (keep-right habit)
-        # MOBIL's incentive criterion on the better side: its gain exceeds Δa_th = MOBIL_GAIN.
-        start = gain[np.arange(len(episodes))[:, None], side, self._index] > MOBIL_GAIN
+        start = gain.max(axis=1) > MOBIL_GAIN   # MOBIL's incentive criterion on the better side
         self.lane_to[episodes] = np.where(start, lane + 2 * side - 1, self.lane_to[episodes])
         self.lane_change_progress[episodes] = np.where(start, 0.0,
                                                        self.lane_change_progress[episodes])
@@ -778,8 +752,6 @@ class HighwayBatch:
         running = active.copy()     # not yet touched another vehicle in this decision step
         for substep in range(self.substeps):
             self._physics_substep(running)
-            # pymunk needs the poses where a collision may begin and, after the last substep,
-            # for the LIDAR (see `_sync_needed`).
             synced = np.flatnonzero(running & self._sync_needed(substep == self.substeps - 1))
             self.world.sync(synced, self.x, self.y, self.heading)
             if self.world.touched.any():     # pymunk saw an ego touch another vehicle
@@ -820,16 +792,11 @@ class HighwayBatch:
         self.y = np.where(frozen, self.y, self._lateral_position())
         self.time = np.where(running, self.time + dt, self.time)
 
-    def _leader_gaps(self, episodes=None):
+    def _leader_gaps(self, episodes=slice(None)):
         """Bumper gap to (inf: none) and speed of each vehicle's leader, in `episodes` or all."""
-        if episodes is None:
-            x, v, lead, has_lead, b = self.x, self.v, self._lead, self._has_lead, self._episodes
-        else:
-            x, v = self.x[episodes], self.v[episodes]
-            lead, has_lead = self._lead[episodes], self._has_lead[episodes]
-            b = np.arange(len(episodes))
-        b = b[:, None]
-        gap = np.where(has_lead, x[b, lead] - x - CAR_LENGTH, np.inf)
+        x, v, lead = self.x[episodes], self.v[episodes], self._lead[episodes]
+        b = np.arange(len(x))[:, None]
+        gap = np.where(self._has_lead[episodes], x[b, lead] - x - CAR_LENGTH, np.inf)
         return gap, v[b, lead]
 
     def _lateral_position(self, episodes=slice(None)):
@@ -905,8 +872,33 @@ class HighwayBatch:
         return {key: value[b].item() for key, value in info.items()}
 
     def render(self, b=0):
-        """A top-down text picture of episode b (`render_ansi`), or None without render_mode."""
-        return render_ansi(self, b) if self.render_mode == "ansi" else None
+        """A top-down text picture of episode b, or None without render_mode: lanes as rows
+        (leftmost on top), 2 m a character, 40 m behind to 100 m ahead of the ego: ``E`` the
+        ego, ``#`` the others, ``=`` the guard rails."""
+        if self.render_mode != "ansi":
+            return None
+        if not self._ever_reset[b]:
+            raise RuntimeError("call reset() before render()")
+        metres_per_char, behind, ahead = 2.0, 40.0, 100.0
+        width = int((behind + ahead) / metres_per_char)
+        rows = [[" "] * width for _ in range(self.lanes)]
+        x, y = self.x[b], self.y[b]
+        for i in range(len(x) - 1, -1, -1):  # the ego last, on top
+            rel = x[i] - x[0]
+            if not -behind <= rel < ahead:
+                continue
+            lane = int(np.clip(y[i] // self.lane_width, 0, self.lanes - 1))
+            col0 = int((rel - CAR_LENGTH / 2 + behind) / metres_per_char)
+            for col in range(max(col0, 0), min(col0 + 3, width)):
+                rows[self.lanes - 1 - lane][col] = "E" if i == 0 else "#"
+        rail = "=" * (width + 2)
+        lines = [rail] + ["|" + "".join(r) + "|" for r in rows] + [rail]
+        c = {key: value[b] for key, value in self.counters.items()}
+        lines.append(f"t {self.time[b]:5.1f} s  speed {self.v[b, 0] / KMH:5.1f} km/h "
+                     f"(set {self.set_speed[b] / KMH:5.1f})  lane {self._ego_lanes()[b]}  "
+                     f"lane changes {c['lane_changes']}  overtakes {c['overtakes']}  "
+                     f"violations {c['violations']}" + ("  COLLISION" if c["collision"] else ""))
+        return "\n".join(lines)
 
     def close(self):
         pass
@@ -915,35 +907,6 @@ class HighwayBatch:
         # Pickling keeps the configuration, not the episodes: the copy must be reset first
         # (pymunk spaces are not copied bit-exactly; rebuilding keeps runs deterministic).
         return functools.partial(HighwayBatch, self.size, self.render_mode, **self.config), ()
-
-
-# ---------- Rendering: a batch's episode as text (``render_mode="ansi"``)
-def render_ansi(batch, b):
-    """A top-down text picture of episode b of `batch`, lanes as rows (leftmost on top), 2 m a
-    character, 40 m behind to 100 m ahead of the ego: ``E`` the ego, ``#`` the others, ``=``
-    the guard rails."""
-    if not batch._ever_reset[b]:
-        raise RuntimeError("call reset() before render()")
-    metres_per_char, behind, ahead = 2.0, 40.0, 100.0
-    width = int((behind + ahead) / metres_per_char)
-    rows = [[" "] * width for _ in range(batch.lanes)]
-    x, y = batch.x[b], batch.y[b]
-    for i in range(len(x) - 1, -1, -1):  # the ego last, on top
-        rel = x[i] - x[0]
-        if not -behind <= rel < ahead:
-            continue
-        lane = int(np.clip(y[i] // batch.lane_width, 0, batch.lanes - 1))
-        col0 = int((rel - CAR_LENGTH / 2 + behind) / metres_per_char)
-        for col in range(max(col0, 0), min(col0 + 3, width)):
-            rows[batch.lanes - 1 - lane][col] = "E" if i == 0 else "#"
-    rail = "=" * (width + 2)
-    lines = [rail] + ["|" + "".join(r) + "|" for r in rows] + [rail]
-    c = {key: value[b] for key, value in batch.counters.items()}
-    lines.append(f"t {batch.time[b]:5.1f} s  speed {batch.v[b, 0] / KMH:5.1f} km/h "
-                 f"(set {batch.set_speed[b] / KMH:5.1f})  lane {batch._ego_lanes()[b]}  "
-                 f"lane changes {c['lane_changes']}  overtakes {c['overtakes']}  "
-                 f"violations {c['violations']}" + ("  COLLISION" if c["collision"] else ""))
-    return "\n".join(lines)
 
 
 class PymunkWorld:
@@ -970,10 +933,8 @@ class PymunkWorld:
                 space.add(rail)
             bodies, shapes = [], []
             for i in range(self.n_bodies):
-                if i == 0:
-                    body = pymunk.Body(1.0, math.inf)
-                else:
-                    body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+                body = (pymunk.Body(1.0, math.inf) if i == 0
+                        else pymunk.Body(body_type=pymunk.Body.KINEMATIC))
                 shape = pymunk.Poly.create_box(body, (CAR_LENGTH, CAR_WIDTH))
                 shape.filter = pymunk.ShapeFilter(categories=CAT_EGO if i == 0 else CAT_VEHICLE)
                 shape.collision_type = CAT_EGO if i == 0 else CAT_VEHICLE
@@ -1007,8 +968,6 @@ class PymunkWorld:
     def sync(self, episodes, x, y, heading):
         """Copy the poses (x, y, heading: (B, vehicles + 1) arrays) into the spaces of
         `episodes`, then step each."""
-        if len(episodes) == 0:
-            return
         n = self.n_bodies
         self._pose[:, :n, self._col_x] = x
         self._pose[:, :n, self._col_x + 1] = y
@@ -1099,8 +1058,7 @@ def register_gymnasium():
         register(GYMNASIUM_ID, entry_point="highway:gymnasium_env", vector_entry_point=vector)
 
 
-# The one thing this module does at import, as env packages do (highway-env, ale-py); only
-# where gymnasium is imported already, so that the main job never pays for it.
+# The one thing this module does at import, as env packages do (highway-env, ale-py).
 if "gymnasium" in sys.modules:
     register_gymnasium()
 
@@ -1135,31 +1093,22 @@ def _gymnasium_classes():
         return (spaces.Box(0.0, 1.0, env.observation_space.shape, np.float32),
                 spaces.Discrete(env.action_space.n))
 
-    class HighwayEnv(gymnasium.Env):
-        """`Highway` as a gymnasium.Env (see `gymnasium_env`)."""
+    class HighwayEnv(Highway, gymnasium.Env):
+        """`Highway` with gymnasium's spaces, as a gymnasium.Env (see `gymnasium_env`)."""
 
         metadata = {"render_modes": ["ansi"], "render_fps": DEFAULTS["decision_hz"]}
+        np_random = gymnasium.Env.np_random   # gymnasium's, with its setter; see reset
 
         def __init__(self, render_mode=None, **config):
-            self.highway = Highway(render_mode=render_mode, **config)
-            self.render_mode, self.config = render_mode, self.highway.config
+            super().__init__(render_mode=render_mode, **config)
             self.metadata = dict(self.metadata, render_fps=self.config["decision_hz"])
-            self.observation_space, self.action_space = single_spaces(self.highway)
+            self.observation_space, self.action_space = single_spaces(self)
 
         def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            obs, info = self.highway.reset(seed=seed, options=options)
-            self._np_random = self.highway.np_random     # the generator the episode draws from
+            gymnasium.Env.reset(self, seed=seed)
+            obs, info = Highway.reset(self, seed=seed, options=options)
+            self._np_random = self.batch.np_random[0]   # the generator the episode draws from
             return obs, info
-
-        def step(self, action):
-            return self.highway.step(action)
-
-        def render(self):
-            return self.highway.render()
-
-        def batch_of(self, size):
-            return self.highway.batch_of(size)
 
         def __reduce__(self):   # as Highway's: the configuration, not the episode
             return functools.partial(gymnasium_env, self.render_mode, **self.config), ()
@@ -1283,10 +1232,6 @@ class Terminated(KeyboardInterrupt):
     def __init__(self, signum=signal.SIGTERM):
         super().__init__(int(signum))
         self.signum = int(signum)
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated(signum)
 
 
 def run_command_line(prog, main, argv=None):
