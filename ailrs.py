@@ -6,23 +6,14 @@ Guy & Recht 2018): a discriminator D(s, a) learns to tell the expert's state-act
 the policy's (a least-squares GAN loss), -log(1 - D) is the policy's reward, and theta moves
 along the random directions whose perturbed rollouts earned the most.
 
-The file reads top to bottom in two parts:
-
-1. **Algorithm 1**, in numpy alone, for any env with gymnasium's reset/step API and discrete
-   actions. First the settings, `Config`: Algorithm 1's inputs and the experiment's, each one
-   field with its default, its range and its doc. Then the loop, `algorithm_1`, with a comment
-   quoting each line of the paper's Algorithm 1 above the code that does it; then its pieces in
-   the order the loop uses them: the normalisation (mu, Sigma) and `RunningStat`,
-   `LinearPolicy` and `rollout`, the least-squares `Discriminator`, and `ars_update`. Read it
-   next to the paper.
-   Algorithm 1's functions assume valid input: it is checked once, where it enters (`train`,
-   the command line, the checkpoint's loader), so the algorithm reads without checks.
-2. Below a banner, the **plumbing**: `train` (its argument checks, resume, worker processes),
-   the checkpoint, the experiment on the highway (demonstrations, the BC baseline, evaluation,
-   the comparison, figures) and the command line, `python ailrs.py`. `import ailrs` and
-   Algorithm 1 need numpy alone; the plumbing imports `highway` (the range rule `number_in`,
-   the env) and `expert` (the expert, the file helpers) inside the functions that need them.
-   Imports go one way: ailrs -> expert -> highway -> lidar.
+The file has two parts. First **Algorithm 1**, in numpy alone, for any env with gymnasium's
+reset/step API and discrete actions: the settings (`Config`), the loop (`algorithm_1`, each
+line of the paper's Algorithm 1 quoted above the code that does it), then its pieces in the
+order the loop uses them. Read it next to the paper; it assumes valid input, checked once where
+it enters (`train`, the command line, the checkpoint's loader). Below a banner, the
+**plumbing**: `train`, the worker processes, the checkpoint, the experiment on the highway and
+the command line, `python ailrs.py`; it imports `highway` and `expert` inside the functions
+that need them (imports go one way: ailrs -> expert -> highway -> lidar).
 
 Every departure from the paper is marked where it happens, by a comment that opens with the
 words "Departure from the paper", and listed in the README. Every random draw comes from one
@@ -121,11 +112,10 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
 
     Input: the settings hp (a Config), among them alpha = hp.step_size, N = hp.n_directions,
     K = hp.top_k and nu = hp.noise; the expert's pairs demo_obs (T, n), demo_actions (T,).
-    Plumbing from `train`, which changes no number: collect(thetas, mu, sigma, env_seeds) is
-    `collect` below with its env bound, or one that returns the same Rollouts faster (see
-    `collect`); after_iteration records the iteration. `oracle`, a diagnostic that is not
-    imitation, maps states (m, n) to the expert's actions (m,) and replaces D's reward (see
-    `train`).
+    Plumbing from `train`, which changes no number: collect(thetas, mu, sigma, env_seeds)
+    returns `collect`'s Rollouts; after_iteration records the iteration. `oracle` (a
+    diagnostic, not imitation: see `train`) maps states (m, n) to the expert's actions (m,)
+    and replaces D's reward.
     """
     while t < iters:   # "repeat ... until Max Iteration"
         mu, sigma = mu_sigma(stat)   # mu_t, Sigma_t, frozen for the whole iteration
@@ -191,9 +181,8 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
 
 def collect(env, thetas, mu, sigma, seeds, max_steps=None):
     """"Collect 2N rollouts": one `rollout` of LinearPolicy(theta, mu, sigma) in `env` per
-    (theta, env seed), in order. `train` hands `algorithm_1` this one, or, where the env steps
-    many episodes at once or there are worker processes, `collect_batched` or `Workers.collect`:
-    they return the same Rollouts, bit for bit (a test checks it)."""
+    (theta, env seed), in order. `collect_batched` and `Workers.collect`, which `train` uses,
+    return the same Rollouts, bit for bit (a test checks it)."""
     return [rollout(env, LinearPolicy(theta, mu, sigma), seed=seed, max_steps=max_steps)
             for theta, seed in zip(thetas, seeds)]
 
@@ -212,8 +201,7 @@ VAR_FLOOR = 1e-8
 
 def normalization_scale(sigma):
     """diag(Sigma)^-1/2 as a vector (n,): 1/sqrt(sigma) where sigma >= VAR_FLOOR, else 0.
-    Assumes valid input (variances >= 0), as every function of Algorithm 1: checked where it
-    enters (`train`, the command line, the checkpoint's loader)."""
+    Assumes valid input (variances >= 0), as all of Algorithm 1: checked where it enters."""
     sigma = np.asarray(sigma, dtype=np.float64)
     scale = np.zeros_like(sigma)
     usable = sigma >= VAR_FLOOR
@@ -447,15 +435,10 @@ class Discriminator:
         """D(s_hat, a) for normalised states (m, n) and int actions (m,): array (m,)."""
         return _sigmoid(self._logits(states, actions))
 
-    def loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
-        """The loss on the expert's and the policy's pairs (normalised states (m, n), actions
-        (m,), m >= 1 each) plus l2/2 ||w||^2, and its gradient: (L, dL/dw (p, n), dL/dc (p,))."""
-        return self._loss_and_grad(s_exp, a_exp, s_pol, a_pol)
-
     def _loss_and_grad(self, s_exp, a_exp, s_pol, a_pol):
-        """`loss_and_grad`'s work: (L, dL/dw, dL/dc), L a Python float with the
-        penalty l2/2 ||w||^2 in it, dL/dw an array (p, n) with the penalty's l2 w in it, dL/dc an
-        array (p,); both new arrays, and the weights and the bias are left as they are."""
+        """The loss on the expert's and the policy's pairs (normalised states (m, n), actions
+        (m,), m >= 1 each) plus l2/2 ||w||^2, and its gradient: (L a float, dL/dw (p, n),
+        dL/dc (p,)), new arrays; the weights and the bias are left as they are."""
         p = self.weights.shape[0]
         loss, g_exp, g_pol = DISCRIMINATOR_LOSSES[self.loss](self._logits(s_exp, a_exp),
                                                              self._logits(s_pol, a_pol))
@@ -470,6 +453,8 @@ class Discriminator:
             grad_c = grad_c + per_action.sum(axis=0)
         return float(loss), grad_w, grad_c
         ### END SOLUTION ls-discriminator
+
+    loss_and_grad = _loss_and_grad
 
     def update(self, s_exp, a_exp, s_pol, a_pol, *, steps, lr):
         """`steps` plain gradient-descent steps of size `lr`; returns the loss after them.
@@ -544,8 +529,7 @@ def ars_update(theta, deltas, r_plus, r_minus, *, step_size, top_k):
 # =============================================================================================
 # ===== end of Algorithm 1. Below: the plumbing (train, workers, checkpoint), the experiment ===
 # =============================================================================================
-# Nothing below changes a number Algorithm 1 computes. `train` checks its arguments where they
-# enter, resumes from a TrainState and runs the rollouts in worker processes.
+# Nothing below changes a number Algorithm 1 computes.
 
 import contextlib      # noqa: E402  (the plumbing's imports live with the plumbing)
 import functools       # noqa: E402
@@ -575,10 +559,9 @@ def check_settings(config, name=str):
     and K <= N; else a ValueError naming the first that is not, as name(field)."""
     values = {}
     for field in dataclasses.fields(Config):
-        value, numeric, words = getattr(config, field.name), rule(field.name), \
-            field.metadata["allowed"]
-        if numeric is not None:
-            values[field.name] = numeric.check(name(field.name), value)
+        value, words = getattr(config, field.name), field.metadata["allowed"]
+        if rule(field.name) is not None:
+            values[field.name] = rule(field.name).check(name(field.name), value)
         elif not (isinstance(value, str) and value in words):
             raise ValueError(f"{name(field.name)} must be one of {', '.join(words)}; got {value!r}")
     if values["top_k"] > values["n_directions"]:
@@ -592,29 +575,24 @@ def train_settings(config):
     return {name: getattr(config, name) for name in TRAIN_SETTINGS}
 
 
-def kept_settings(config, max_steps=None):
-    """What a TrainState keeps of its settings, which a resume must repeat."""
-    return dict(train_settings(config), max_steps=max_steps)
-
-
 def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=None,
           oracle=None, **settings):
     """Train a linear policy by AILRS (Algorithm 1) to imitate `demos` in `env`: returns
     (LinearPolicy(theta_T, mu_T, Sigma_T), history: a dict per iteration, resumed ones too),
-    which depend on the arguments alone (not on `workers`) if env.reset(seed=s) fixes an
-    episode. Every argument is checked here, once: Algorithm 1's functions assume valid input.
+    the same for any `workers` if env.reset(seed=s) fixes an episode. Every argument is
+    checked here, once: Algorithm 1's functions assume valid input.
 
-    env: an env with gymnasium's API and discrete actions, or a zero-argument maker of one (its
-    reward is recorded, never trained on). demos: (observations (T, n), actions (T,)), or an
-    object with .observations, .actions. settings: the train=True fields of `Config`. workers:
-    processes for the rollouts (`Workers`). max_steps: cap on a training rollout's length.
-    callback(state, record) after each iteration: a TrainState snapshot (`save_state` saves
-    it) and the history record, to which it may add numbers. state: a TrainState to continue,
-    of the same settings. oracle: None (AILRS) or a DIAGNOSTIC, not imitation: states (m, n)
-    -> the expert's int actions (m,); a step's reward is then 1 where the policy acted as the
-    expert, else 0 (the best any D could give; D is trained, unused). Raises ValueError
-    (TypeError for an unknown setting), a worker's exception, WorkerDied, FloatingPointError
-    (diverged); a KeyboardInterrupt comes out once the workers are stopped.
+    env: an env with gymnasium's API and discrete actions (its reward is recorded, never
+    trained on), or a zero-argument maker of one. demos: (observations (T, n), actions (T,)),
+    or an object with .observations, .actions. settings: the train=True fields of `Config`.
+    workers: processes for the rollouts (`Workers`). max_steps: cap on a training rollout's
+    length. callback(state, record) after each iteration: a TrainState snapshot and the
+    history record, to which it may add numbers. state: a TrainState to continue, of the same
+    settings. oracle: None (AILRS) or a DIAGNOSTIC, not imitation: states (m, n) -> the
+    expert's actions (m,); a step's reward is then 1 where the policy acted as the expert,
+    else 0 (D is trained, unused). Raises ValueError (TypeError for an unknown setting), a
+    worker's exception, WorkerDied, FloatingPointError (diverged); a KeyboardInterrupt comes
+    out once the workers are stopped.
     """
     from highway import number_in
     unknown = sorted(set(settings) - set(TRAIN_SETTINGS))
@@ -634,7 +612,7 @@ def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=
     try:
         n_actions, n_features = _env_sizes(env_instance)    # p, n
         demo_obs, demo_actions = check_demos(demos, n_actions, n_features)
-        config = kept_settings(hp, max_steps)
+        config = dict(train_settings(hp), max_steps=max_steps)   # what a resume must repeat
         if state is None:
             t, history = 0, []
             theta, stat, disc, rng = initialize(n_actions, n_features, hp)
@@ -647,7 +625,7 @@ def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=
         else:
             collect_rollouts = functools.partial(collect_batched, env_instance, {},
                                                  max_steps=max_steps)
-        record = _IterationRecorder(history, demo_actions, config, callback)
+        record = _recorder(history, demo_actions, config, callback)
         theta, stat, disc = algorithm_1(collect_rollouts, demo_obs, demo_actions, t, theta, stat,
                                         disc, rng, hp, iters=iters, after_iteration=record,
                                         oracle=oracle)
@@ -656,7 +634,7 @@ def train(env, demos, *, iters, workers=1, max_steps=None, callback=None, state=
             pool.stop()
         if made_here and hasattr(env_instance, "close"):
             env_instance.close()
-    return LinearPolicy(theta, *mu_sigma(stat)), record.history
+    return LinearPolicy(theta, *mu_sigma(stat)), history
 
 
 def check_demos(demos, n_actions, n_features):
@@ -719,26 +697,23 @@ def _resumed(state, config, shape, iters):
             state.disc.copy(), rng, list(state.history))
 
 
-class _IterationRecorder:
-    """`after_iteration`: the iteration's record into the history, a snapshot to the callback."""
+def _recorder(history, demo_actions, config, callback):
+    """`after_iteration`: the iteration's record into `history`, a snapshot to the callback."""
+    started = [time.perf_counter()]
 
-    def __init__(self, history, demo_actions, config, callback):
-        self.history, self.demo_actions, self.config = history, demo_actions, config
-        self.callback, self.started = callback, time.perf_counter()
-
-    def __call__(self, t, theta, stat, disc, rng, *, rollouts, returns, disc_loss, expert_hat,
-                 policy_hat, policy_actions):
+    def after_iteration(t, theta, stat, disc, rng, *, rollouts, returns, disc_loss, expert_hat,
+                        policy_hat, policy_actions):
         if not all(np.all(np.isfinite(a)) for a in (theta, stat.mean, stat.m2, disc.weights)):
             raise FloatingPointError("theta, the states' statistic or D became NaN or inf (an "
                                      "observation of the env that is not finite?)")
         r_plus, r_minus = returns[0::2], returns[1::2]
-        keep = top_directions(r_plus, r_minus, self.config["top_k"])
+        keep = top_directions(r_plus, r_minus, config["top_k"])
         info = [r.last_info for r in rollouts]     # the means of its finite numbers (speed, ...)
         numbers = [k for k, v in info[0].items()
                    if isinstance(v, (bool, int, float, np.number)) and np.isfinite(float(v))]
         record = {
             "iteration": t - 1,
-            "d_expert": float(np.mean(disc.prob(expert_hat, self.demo_actions))),
+            "d_expert": float(np.mean(disc.prob(expert_hat, demo_actions))),
             "d_policy": float(np.mean(disc.prob(policy_hat, policy_actions))),
             "reward_mean": float(np.mean(returns)), "reward_max": float(np.max(returns)),
             "disc_loss": float(disc_loss),
@@ -748,14 +723,15 @@ class _IterationRecorder:
             "info_mean": {k: float(np.mean([float(i.get(k, np.nan)) for i in info]))
                           for k in numbers},
             "states_seen": int(stat.count), "theta_norm": float(np.linalg.norm(theta)),
-            "seconds": time.perf_counter() - self.started,
+            "seconds": time.perf_counter() - started[0],
         }
-        self.history.append(record)
-        if self.callback is not None:
-            snapshot = TrainState(t, theta.copy(), stat.copy(), disc.copy(),
-                                  rng.bit_generator.state, list(self.history), dict(self.config))
-            self.callback(snapshot, record)
-        self.started = time.perf_counter()
+        history.append(record)
+        if callback is not None:
+            callback(TrainState(t, theta.copy(), stat.copy(), disc.copy(),
+                                rng.bit_generator.state, list(history), dict(config)), record)
+        started[0] = time.perf_counter()
+
+    return after_iteration
 
 
 # The most episodes `collect_batched` steps as one batch (a bigger share runs as several, with
@@ -937,7 +913,7 @@ def _worker_main(env, pipe, parent_ends):
 class TrainState:
     """Everything `train` needs to continue a run bit for bit: t; theta_t; the RunningStat of
     every training state so far; D; the generator's state; one history record an iteration;
-    `train`'s settings and max_steps (`kept_settings`). A run folder's checkpoint adds run =
+    `train`'s settings and max_steps. A run folder's checkpoint adds run =
     (Config, observations, actions, lengths): a resume or an evaluation needs no other file."""
     iteration: int
     theta: np.ndarray
@@ -975,11 +951,16 @@ def save_state(path, state):
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
-# A checkpoint's arrays, kind (finite floats, integers, JSON text) and dimensions; `_state_from`
-# checks how their sizes fit together. A run folder's has RUN_KEYS too.
+# A checkpoint's arrays: kind (finite floats, whole numbers, JSON text) and dimensions. A run
+# folder's has RUN_KEYS too.
 STATE_KEYS = dict(iteration="i0", theta="f2", stat_count="i0", stat_mean="f1", stat_m2="f1",
                   disc_weights="f2", disc_bias="f1", rng_state="t1", history="t1", config="t1")
 RUN_KEYS = dict(settings="t1", demo_observations="f2", demo_actions="i1", demo_lengths="i1")
+
+
+def _need(ok, what):
+    if not ok:
+        raise ValueError(what)
 
 
 def load_state(path, given=None):
@@ -988,65 +969,55 @@ def load_state(path, given=None):
     setting in its Config range (after `given` replaces some: --resume's --iters, --workers),
     demonstrations that fit theta. Anything else: a ValueError of one line naming the file."""
     from expert import read_npz
-    arrays = read_npz(path)
+    a = read_npz(path)
     try:
-        keys = dict(STATE_KEYS, **(RUN_KEYS if "settings" in arrays else {}))
-        missing = [key for key in keys if key not in arrays]
+        keys = dict(STATE_KEYS, **(RUN_KEYS if "settings" in a else {}))
+        missing = [key for key in keys if key not in a]
         _need(not missing, f"it lacks {', '.join(missing)}")
         for key, (kind, ndim) in keys.items():
-            a = arrays[key]
-            _need(a.ndim == int(ndim) and (a.dtype == np.uint8 if kind == "t" else
-                                           a.dtype.kind in {"i": "iu", "f": "f"}[kind])
-                  and (kind != "f" or np.all(np.isfinite(a))),
+            dtype_ok = (a[key].dtype == np.uint8 if kind == "t" else
+                        a[key].dtype.kind in {"i": "iu", "f": "f"}[kind])
+            _need(a[key].ndim == int(ndim) and dtype_ok and
+                  (kind != "f" or np.all(np.isfinite(a[key]))),
                   f"{key} must be {dict(f='finite floats', i='whole numbers', t='JSON text')[kind]}"
                   f" of {ndim} dimension(s)")
-        return _state_from(arrays, given or {})
+        text = {key: json.loads(a[key].tobytes()) for key, kind in keys.items() if kind == "t1"}
+        theta, iteration, count = a["theta"].astype(np.float64), int(a["iteration"]), \
+            int(a["stat_count"])
+        (p, n), config, history = theta.shape, text["config"], text["history"]
+        _need(min(p, n, iteration + 1, count + 1) >= 1 and np.all(a["stat_m2"] >= 0)
+              and a["stat_mean"].shape == a["stat_m2"].shape == (n,)
+              and a["disc_weights"].shape == (p, n) and a["disc_bias"].shape == (p,),
+              "theta (p, n), the statistic of n coordinates (count, m2 >= 0) and D must fit")
+        _need(isinstance(config, dict) and set(config) == {*TRAIN_SETTINGS, "max_steps"} and
+              (config["max_steps"] is None or rule("iters").accepts(config["max_steps"])),
+              "config must hold train's settings and max_steps (None or a whole number >= 1)")
+        hp = check_settings(Config(**{k: config[k] for k in TRAIN_SETTINGS}),
+                            lambda f: f"config {f}")
+        _need(isinstance(history, list) and len(history) == iteration and
+              all(isinstance(r, dict) and r.get("iteration") == t for t, r in enumerate(history)),
+              "history must hold one record per completed iteration")
+        np.random.Generator(np.random.PCG64()).bit_generator.state = text["rng_state"]  # usable?
+        stat, disc = RunningStat(n), Discriminator(p, n, l2=hp.disc_l2, loss=hp.disc_loss)
+        stat.count, stat.mean, stat.m2 = count, *(a[k].astype(np.float64) for k in ("stat_mean",
+                                                                                      "stat_m2"))
+        disc.weights, disc.bias = (a[k].astype(np.float64) for k in ("disc_weights", "disc_bias"))
+        run = None
+        if "settings" in text:
+            _need(isinstance(text["settings"], dict) and set(text["settings"]) == set(FIELDS),
+                  "settings must hold every setting of the run")
+            run_config = check_config(Config(**dict(text["settings"], **(given or {}))),
+                                      lambda f: f"settings {f}")
+            env = make_highway(run_config)
+            _need((p, n) == (env.action_space.n, env.observation_space.shape[0]),
+                  f"theta {(p, n)} does not fit the run's highway")
+            observations, actions = check_demos((a["demo_observations"], a["demo_actions"]), p, n)
+            lengths = a["demo_lengths"].astype(np.int64)
+            _need(np.all(lengths >= 1) and lengths.sum() == len(actions),
+                  "demo_lengths must be >= 1 and sum to the demonstrations' pairs")
+            run = (run_config, observations, actions, lengths)
     except (KeyError, TypeError, ValueError, OverflowError) as error:
         raise ValueError(f"{path}: not a valid AILRS checkpoint ({error})") from None
-
-
-def _need(ok, what):
-    if not ok:
-        raise ValueError(what)
-
-
-def _state_from(a, given):
-    """A TrainState from a checkpoint's arrays of the right kinds (see `load_state`)."""
-    text = {key: json.loads(a[key].tobytes()) for key in ("rng_state", "history", "config",
-                                                          "settings") if key in a}
-    theta, iteration, count = a["theta"].astype(np.float64), int(a["iteration"]), \
-        int(a["stat_count"])
-    (p, n), config, history = theta.shape, text["config"], text["history"]
-    _need(min(p, n, iteration + 1, count + 1) >= 1 and np.all(a["stat_m2"] >= 0)
-          and a["stat_mean"].shape == a["stat_m2"].shape == (n,)
-          and a["disc_weights"].shape == (p, n) and a["disc_bias"].shape == (p,),
-          "theta (p, n), the statistic of n coordinates (count, m2 >= 0) and D must fit")
-    _need(isinstance(config, dict) and set(config) == {*TRAIN_SETTINGS, "max_steps"} and
-          (config["max_steps"] is None or rule("iters").accepts(config["max_steps"])),
-          "config must hold train's settings and max_steps (None or a whole number >= 1)")
-    hp = check_settings(Config(**{k: config[k] for k in TRAIN_SETTINGS}), lambda f: f"config {f}")
-    _need(isinstance(history, list) and len(history) == iteration and
-          all(isinstance(r, dict) and r.get("iteration") == t for t, r in enumerate(history)),
-          "history must hold one record per completed iteration")
-    np.random.Generator(np.random.PCG64()).bit_generator.state = text["rng_state"]   # usable?
-    stat, disc = RunningStat(n), Discriminator(p, n, l2=hp.disc_l2, loss=hp.disc_loss)
-    stat.count, stat.mean, stat.m2 = count, *(a[k].astype(np.float64) for k in ("stat_mean",
-                                                                                  "stat_m2"))
-    disc.weights, disc.bias = (a[k].astype(np.float64) for k in ("disc_weights", "disc_bias"))
-    run = None
-    if "settings" in text:
-        _need(isinstance(text["settings"], dict) and set(text["settings"]) == set(FIELDS),
-              "settings must hold every setting of the run")
-        run_config = check_config(Config(**dict(text["settings"], **given)),
-                                  lambda f: f"settings {f}")
-        env = make_highway(run_config)
-        _need((p, n) == (env.action_space.n, env.observation_space.shape[0]),
-              f"theta {(p, n)} does not fit the run's highway")
-        observations, actions = check_demos((a["demo_observations"], a["demo_actions"]), p, n)
-        lengths = a["demo_lengths"].astype(np.int64)
-        _need(np.all(lengths >= 1) and lengths.sum() == len(actions),
-              "demo_lengths must be >= 1 and sum to the demonstrations' pairs")
-        run = (run_config, observations, actions, lengths)
     return TrainState(iteration, theta, stat, disc, text["rng_state"], history, config, run)
 
 
@@ -1107,11 +1078,6 @@ def expert_oracle(expert):
 # ---------------------------------------------------------------------------------------------
 # The baseline: behaviour cloning (BC), the same linear policy class fitted by softmax regression
 # ---------------------------------------------------------------------------------------------
-#
-# BC reads the demonstrations as a labelled data set, state -> action, and fits the policy class
-# AILRS trains, scores theta diag(sigma)^-1/2 (s - mu) and the argmax, with mu and sigma the mean
-# and variance of the demonstration states: multinomial logistic regression (softmax
-# cross-entropy), its gradient written out by hand, minimised by full-batch gradient descent.
 
 def _log_softmax(logits):
     """Row-wise log softmax of an (m, p) array, shifted by the row maximum: exp cannot overflow."""
@@ -1136,7 +1102,8 @@ def bc_loss_and_grad(theta, states_hat, actions, l2):
 
 def fit_bc(observations, actions, n_actions, *, steps=500, lr=None, l2=1e-4):
     """BC: fit the linear policy to the demonstrations (T, n) and actions (T,) in [0, n_actions)
-    by softmax regression; returns (theta, mu, sigma) for `LinearPolicy`, no randomness.
+    as a labelled data set, by softmax regression (its gradient by hand, `bc_loss_and_grad`);
+    returns (theta, mu, sigma) for `LinearPolicy`, no randomness.
 
     mu and sigma are the states' mean and variance; theta, from 0, minimises the mean
     cross-entropy plus l2/2 ||theta||^2 by `steps` of full-batch gradient descent. lr=None takes
@@ -1233,6 +1200,10 @@ def summarize_results(per_policy):
     return out
 
 
+FIGURES = (("lane_changes_normalized", "Normalized number of lane changes (paper Fig. 2)"),
+           ("lane_change_reward", "Rewards of lane changes (paper Fig. 3)"))
+
+
 def format_results(results):
     """The comparison as a text table and text bar charts of the paper's two figures."""
     labels = ("speed km/h", "lane changes", "lane ch. / expert", "lane-ch. reward", "overtakes",
@@ -1252,10 +1223,6 @@ def format_results(results):
             shown = "n/a" if value is None else f"{value:.2f}"
             lines.append(f"  {name:7s} {bar:30s} {shown:>7s}")
     return "\n".join(lines)
-
-
-FIGURES = (("lane_changes_normalized", "Normalized number of lane changes (paper Fig. 2)"),
-           ("lane_change_reward", "Rewards of lane changes (paper Fig. 3)"))
 
 
 def plot_results(results, history, folder, curve=()):
@@ -1355,10 +1322,8 @@ def _progress_line(record, iters, elapsed, first):
 
 
 # ---------------------------------------------------------------------------------------------
-# The run folder. state.npz (every setting, theta, the statistic, D, the generator, the history,
-# the demonstrations) is the one file read back: by a resume, --eval and --watch. demos.npz,
-# config.json, progress.csv, policy.npz, results.json and the figures are for people. Every file
-# is written by `expert.write_atomic` (whole, or the old one) under the folder's flock.
+# The run folder. state.npz is the one file read back (by a resume, --eval and --watch); the
+# others are for people. Every file is written by `expert.write_atomic` under the folder's flock.
 # ---------------------------------------------------------------------------------------------
 
 RESUME_MAY_CHANGE = ("iters", "workers")   # a resume trains longer or on more cores, no more
@@ -1442,7 +1407,7 @@ def new_run(given, out, demos_path):
         theta, stat, disc, rng = initialize(env.action_space.n, env.observation_space.shape[0],
                                             config)
         state = TrainState(0, theta, stat, disc, rng.bit_generator.state, [],
-                           kept_settings(config),
+                           dict(train_settings(config), max_steps=None),
                            (config, demos.observations, demos.actions, demos.lengths))
         return experiment(folder, state, demos)
 
