@@ -559,11 +559,12 @@ def check_settings(config, name=str):
     and K <= N; else a ValueError naming the first that is not, as name(field)."""
     values = {}
     for field in dataclasses.fields(Config):
-        value, words = getattr(config, field.name), field.metadata["allowed"]
-        if rule(field.name) is not None:
-            values[field.name] = rule(field.name).check(name(field.name), value)
-        elif not (isinstance(value, str) and value in words):
-            raise ValueError(f"{name(field.name)} must be one of {', '.join(words)}; got {value!r}")
+        value, numeric = getattr(config, field.name), rule(field.name)
+        if numeric is not None:
+            values[field.name] = numeric.check(name(field.name), value)
+        elif not (isinstance(value, str) and value in field.metadata["allowed"]):
+            words = ", ".join(field.metadata["allowed"])
+            raise ValueError(f"{name(field.name)} must be one of {words}; got {value!r}")
     if values["top_k"] > values["n_directions"]:
         raise ValueError(f"{name('top_k')} must be at most n_directions "
                          f"({values['n_directions']}); got {values['top_k']}")
@@ -741,9 +742,9 @@ BATCH_EPISODES_MAX = 64
 
 
 def collect_batched(env, batches, thetas, mu, sigma, seeds, max_steps=None):
-    """`collect`, in batches of up to BATCH_EPISODES_MAX episodes (`rollout_batch`) where the
-    env has ``batch_of(size)`` (looked up on ``env.unwrapped`` too, past gymnasium's wrappers),
-    else by `collect`: the same Rollouts, bit for bit. `batches` keeps the batches by size."""
+    """`collect`, by `rollout_batch` in batches of up to BATCH_EPISODES_MAX episodes where the
+    env (or env.unwrapped) has ``batch_of(size)``: the same Rollouts, bit for bit. `batches`
+    keeps the batch envs by size."""
     batch_of = getattr(getattr(env, "unwrapped", env), "batch_of", None)
     if not callable(batch_of) or not thetas:
         return collect(env, thetas, mu, sigma, seeds, max_steps)
@@ -795,13 +796,12 @@ STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SI
 
 
 class Workers:
-    """PLUMBING: `count` worker processes, each with its own env and one duplex pipe: `collect`
-    hands worker i the rollouts i, i + count, ... and returns them all in order; `stop` ends
-    the workers. A worker holds only its own end of its own pipe (it closes the others it
-    inherited), so the trainer's close, or its death, is EOF at the worker's next recv or send
-    and it ends, under fork, forkserver and spawn alike; a dead worker is seen by its process
-    sentinel (WorkerDied). Not multiprocessing.Pool or ProcessPoolExecutor: their workers hold
-    the ends of shared queues, and outlive a SIGKILLed trainer (`tests/bench.py --pool`)."""
+    """`count` worker processes, each with its own env and one duplex pipe: `collect` hands
+    worker i the rollouts i, i + count, ... and returns them all in order; `stop` ends them. A
+    worker holds only its own end of its own pipe (it closes the others it inherited), so the
+    trainer's close, or its death, is EOF at the worker, which ends, under fork, forkserver and
+    spawn alike; a dead worker is seen by its sentinel (WorkerDied). Not multiprocessing.Pool:
+    its workers share queues and outlive a SIGKILLed trainer (`tests/bench.py --pool`)."""
 
     def __init__(self, env, count):
         self.processes, self.pipes, self.busy = [], [], set()
@@ -1244,10 +1244,9 @@ def plot_results(results, history, folder, curve=()):
 
     for (key, title), name in zip(FIGURES, ("lane_changes.png", "lane_change_reward.png")):
         fig, ax = plt.subplots(figsize=(4, 3))
-        ax.bar(names, [np.nan if results[n][key]["mean"] is None else results[n][key]["mean"]
-                       for n in names], capsize=4,
-               yerr=[np.nan if results[n][key]["std"] is None else results[n][key]["std"]
-                     for n in names])
+        mean, std = (np.array([results[n][key][s] for n in names], dtype=float)   # None: nan
+                     for s in ("mean", "std"))
+        ax.bar(names, mean, yerr=std, capsize=4)
         ax.set_title(title.split(" (")[0])
         save(fig, name)
     if history:
@@ -1386,8 +1385,7 @@ def load_run(folder, given=None):
 
 def new_run(given, out, demos_path):
     """`python ailrs.py`: a new run. The settings and any --demos are checked before the folder
-    is made; the checkpoint of iteration 0 is the first file written (`experiment`), once the
-    demonstrations are recorded."""
+    is made; once the demonstrations are recorded, `experiment` writes the first checkpoint."""
     from expert import load
     config = check_config(Config(**given))
     demos = None if demos_path is None else load(demos_path, env=make_highway(config))
@@ -1438,8 +1436,8 @@ def experiment(folder, state, demos=None):
     from expert import Expert, save
     config = state.run[0]
     env = make_highway(config)
-    expert, first, started, last = Expert.for_env(env), state.iteration, time.perf_counter(), \
-        [state]
+    expert, first, last = Expert.for_env(env), state.iteration, [state]
+    started = time.perf_counter()
 
     def checkpoint(snapshot, record):
         t = snapshot.iteration
