@@ -307,7 +307,7 @@ class LinearPolicy:
 
     def act(self, state):
         """The action for one state (n,) float64, a Python int."""
-        return int(np.argmax(self._weights @ state - self._offset))
+        return int(np.argmax(self.scores(state)))
 
     def act_batch(self, states):
         """The actions for a batch of states (m, n): int64 array (m,), each exactly `act`'s
