@@ -76,7 +76,7 @@ class Config:
     seed: int = setting(0, "The one seed of training (directions and training episodes).",
                         (int, 0, 2**32 - 1), train=True)
     workers: int = setting(0, "Processes for the 2N rollouts; 0 means all cores. Results do not "
-                           "depend on it.", (int, 0, 4 * (os.cpu_count() or 1)))
+                           "depend on it.", (int, 0, 256))
     demo_episodes: int = setting(20, "Expert episodes recorded as demonstrations (env seeds "
                                  "2**31 + i).", (int, 1, 10**4))
     eval_episodes: int = setting(20, "Held-out evaluation episodes per policy (env seeds 2**31 + "
