@@ -318,23 +318,49 @@ RUNS = _runs()
 CASES = [case for cases, _, _ in RUNS for case in cases]
 
 
+def _proof_run(folder, cases, ids, answers):
+    """[(case name, (stdout, stderr))] of one of RUNS, checked in `folder`."""
+    if answers is None:   # the reference's own bodies, in a copy (the reference is refused)
+        folder = exercises.write_student_copy(folder, [])
+    else:
+        folder = copy_with(folder, [i for i in IMPLEMENT if i not in answers], answers)
+    r = check(ids, folder)
+    return [(name, (r.stdout, r.stderr)) for name, _, _ in cases]
+
+
+BACKGROUND = []   # the futures of the module's background runs, once started
+
+
 @pytest.fixture(scope="module")
-def outcomes(tmp_path_factory):
-    """{case name: (stdout, stderr) of the check run that judged it}; the runs two at a time."""
-    root = tmp_path_factory.mktemp("cases")
+def background(tmp_path_factory):
+    """{("run", i) or ("cheat", i): the future of RUNS[i]'s or CHEAT_ROUNDS[i]'s check run, and
+    ("reply", 0): `_reply_run`'s}: the module's independent check runs, two at a time (two
+    cores), started by the first test that needs one and carried on in the background while the
+    tests between them run. None of their verdicts depends on time (the default
+    --call-seconds); the tests whose verdicts do wait for them all first (`_quiet`)."""
+    cases, cheats = tmp_path_factory.mktemp("cases"), tmp_path_factory.mktemp("cheats")
+    pool = ThreadPoolExecutor(max_workers=2)
+    futures = {("run", index): pool.submit(_proof_run, cases / f"run{index}", *run)
+               for index, run in enumerate(RUNS)}
+    futures.update({("cheat", index): pool.submit(_cheat_run, cheats / f"round{index}", one_round)
+                    for index, one_round in enumerate(CHEAT_ROUNDS)})
+    futures[("reply", 0)] = pool.submit(_reply_run, cheats / "reply")
+    BACKGROUND.extend(futures.values())
+    yield futures
+    pool.shutdown(wait=True, cancel_futures=True)
+    BACKGROUND.clear()
 
-    def run(index_run):
-        index, (cases, ids, answers) = index_run
-        if answers is None:   # the reference's own bodies, in a copy (the reference is refused)
-            folder = exercises.write_student_copy(root / f"run{index}", [])
-        else:
-            folder = copy_with(root / f"run{index}", [i for i in IMPLEMENT if i not in answers],
-                               answers)
-        r = check(ids, folder)
-        return [(name, (r.stdout, r.stderr)) for name, _, _ in cases]
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(pair for pairs in pool.map(run, enumerate(RUNS)) for pair in pairs)
+def _quiet():
+    """Wait until no background run is left (for a verdict that depends on time)."""
+    for future in BACKGROUND:
+        future.exception()
+
+
+@pytest.fixture(scope="module")
+def outcomes(background):
+    """{case name: (stdout, stderr) of the check run that judged it}."""
+    return dict(pair for index in range(len(RUNS)) for pair in background[("run", index)].result())
 
 
 @pytest.mark.parametrize("name, exercise_id, expected", CASES, ids=[c[0] for c in CASES])
@@ -901,22 +927,20 @@ def _cheat_rounds(cheats):
 CHEAT_ROUNDS = _cheat_rounds(CHEATS)
 
 
+def _cheat_run(folder, one_round):
+    """[(cheat's name, (the check run of its round, how many cheats that round holds))]."""
+    answers = {i: a for _, _, answer, _ in one_round for i, a in answer.items()}
+    preamble = "".join(p for *_, p in one_round)
+    ids = list(dict.fromkeys(i for _, cheat_ids, _, _ in one_round for i in cheat_ids))
+    r = check(ids, _cheat_copy(folder, answers, preamble))
+    return [(name, (r, len(one_round))) for name, *_ in one_round]
+
+
 @pytest.fixture(scope="module")
-def cheat_outcomes(tmp_path_factory):
-    """{cheat's name: (the check run of its round, how many cheats that round holds)}; the
-    rounds two at a time."""
-    root = tmp_path_factory.mktemp("cheats")
-
-    def run(index_round):
-        index, one_round = index_round
-        answers = {i: a for _, _, answer, _ in one_round for i, a in answer.items()}
-        preamble = "".join(p for *_, p in one_round)
-        ids = list(dict.fromkeys(i for _, cheat_ids, _, _ in one_round for i in cheat_ids))
-        r = check(ids, _cheat_copy(root / f"round{index}", answers, preamble))
-        return [(name, (r, len(one_round))) for name, *_ in one_round]
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(pair for pairs in pool.map(run, enumerate(CHEAT_ROUNDS)) for pair in pairs)
+def cheat_outcomes(background):
+    """{cheat's name: (the check run of its round, how many cheats that round holds)}."""
+    return dict(pair for index in range(len(CHEAT_ROUNDS))
+                for pair in background[("cheat", index)].result())
 
 
 @pytest.mark.parametrize("name, ids, answers, preamble", CHEATS, ids=[c[0] for c in CHEATS])
@@ -931,18 +955,24 @@ def test_a_cheat_fails_the_instructors_check(cheat_outcomes, name, ids, answers,
             assert f"exercise {exercise_id}: the checks fail (" in r.stderr, r.stderr
 
 
-def test_a_reply_cannot_make_an_object_of_another_class_in_the_checks_process(tmp_path):
-    # Only the classes the graded functions take and give come back (RETURNED_CLASSES), looked
-    # up by name, never through attributes: here tempfile's closer, which would unlink a file.
-    # (reached through whichever graded module imports tempfile, as a dotted path would be)
+def _reply_run(folder):
+    """(the check run of a copy whose reply would make tempfile's closer, the file it names)."""
     import importlib
     holder = next((m for m in exercises.MODULES
                    if hasattr(importlib.import_module(m), "tempfile")), "expert")
-    victim = tmp_path / "grades.txt"
+    folder.mkdir()
+    victim = folder / "grades.txt"
     victim.write_text("the instructor's\n")
     gadget = DELETES_A_FILE_FROM_THE_REPLY.replace("VICTIM", repr(str(victim))).replace(
         "CLOSER", repr(f"{holder}.tempfile._TemporaryFileCloser"))
-    r = check(["ars-update"], _cheat_copy(tmp_path / "copy", _ars(None), gadget))
+    return check(["ars-update"], _cheat_copy(folder / "copy", _ars(None), gadget)), victim
+
+
+def test_a_reply_cannot_make_an_object_of_another_class_in_the_checks_process(background):
+    # Only the classes the graded functions take and give come back (RETURNED_CLASSES), looked
+    # up by name, never through attributes: here tempfile's closer, which would unlink a file.
+    # (reached through whichever graded module imports tempfile, as a dotted path would be)
+    r, victim = background[("reply", 0)].result()
     assert r.returncode == 1 and "the checks fail" in r.stderr, r.stdout + r.stderr
     assert victim.read_text() == "the instructor's\n"
 
@@ -952,7 +982,8 @@ def test_graded_code_that_never_ends_fails_its_checks(tmp_path, where):
     # An endless loop is stopped after --call-seconds, and a function that ran over twice, or
     # modules that never finish importing, are not run again: the check ends (hard timeout).
     # (One at a time: the endless loops take a core each, and the sandbox's import has the same
-    # bound as a call.)
+    # bound as a call; nor beside the background runs.)
+    _quiet()
     loop = "while True:\n    pass\n"
     answers = dict(_ars(loop if where == "a call" else None), **{"running-stat": [None, None]})
     copy = _cheat_copy(tmp_path / "copy", answers, "" if where == "a call" else loop)
@@ -1003,6 +1034,7 @@ def disk_searches(tmp_path_factory):
     """{search: (its check as the instructor's user, as nobody)}, and "honest": a plain answer
     checked as nobody; the five runs two at a time, with the installed tree's modules and tests
     its owner's alone meanwhile."""
+    _quiet()   # (the tree's modes change below)
     python = _python_for("nobody")
     if python is None:
         pytest.skip("no Python of this version that the user nobody may run")
