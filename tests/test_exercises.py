@@ -328,23 +328,33 @@ def _proof_run(folder, cases, ids, answers):
     return [(name, (r.stdout, r.stderr)) for name, _, _ in cases]
 
 
+REPLY_TEST = "test_a_reply_cannot_make_an_object_of_another_class_in_the_checks_process"
 BACKGROUND = []   # the futures of the module's background runs, once started
 
 
-@pytest.fixture(scope="module")
-def background(tmp_path_factory):
+@pytest.fixture(scope="module", autouse=True)
+def background(request, tmp_path_factory):
     """{("run", i) or ("cheat", i): the future of RUNS[i]'s or CHEAT_ROUNDS[i]'s check run, and
     ("reply", 0): `_reply_run`'s}: the module's independent check runs, two at a time (two
-    cores), started by the first test that needs one and carried on in the background while the
-    tests between them run. None of their verdicts depends on time (the default
+    cores), started with the module's first test and carried on in the background while the
+    tests before the proof's (which the file puts after them) run. None of their verdicts depends on time (the default
     --call-seconds); the tests whose verdicts do wait for them all first (`_quiet`)."""
+    # (only those that a test selected here reads)
+    mine = [item for item in request.session.items if item.module is request.module]
+    wanted = {name for item in mine for name in item.fixturenames} | {
+        item.originalname for item in mine}
     cases, cheats = tmp_path_factory.mktemp("cases"), tmp_path_factory.mktemp("cheats")
     pool = ThreadPoolExecutor(max_workers=2)
-    futures = {("run", index): pool.submit(_proof_run, cases / f"run{index}", *run)
-               for index, run in enumerate(RUNS)}
-    futures.update({("cheat", index): pool.submit(_cheat_run, cheats / f"round{index}", one_round)
-                    for index, one_round in enumerate(CHEAT_ROUNDS)})
-    futures[("reply", 0)] = pool.submit(_reply_run, cheats / "reply")
+    futures = {}
+    if "outcomes" in wanted:
+        futures.update({("run", index): pool.submit(_proof_run, cases / f"run{index}", *run)
+                        for index, run in enumerate(RUNS)})
+    if "cheat_outcomes" in wanted:
+        futures.update({("cheat", index): pool.submit(_cheat_run, cheats / f"round{index}",
+                                                      one_round)
+                        for index, one_round in enumerate(CHEAT_ROUNDS)})
+    if REPLY_TEST in wanted:
+        futures[("reply", 0)] = pool.submit(_reply_run, cheats / "reply")
     BACKGROUND.extend(futures.values())
     yield futures
     pool.shutdown(wait=True, cancel_futures=True)
@@ -361,18 +371,6 @@ def _quiet():
 def outcomes(background):
     """{case name: (stdout, stderr) of the check run that judged it}."""
     return dict(pair for index in range(len(RUNS)) for pair in background[("run", index)].result())
-
-
-@pytest.mark.parametrize("name, exercise_id, expected", CASES, ids=[c[0] for c in CASES])
-def test_each_check_passes_on_correct_answers_and_fails_on_a_blank_or_wrong_one(
-        outcomes, name, exercise_id, expected):
-    stdout, stderr = outcomes[name]
-    lines = [line for line in (stdout + stderr).splitlines()
-             if line.startswith(f"exercise {exercise_id}: ")]
-    assert len(lines) == 1, stdout + stderr
-    verdict = "pass" if expected == "pass" else "fail"
-    assert lines[0].startswith(f"exercise {exercise_id}: the checks {verdict} ("), lines[0]
-    assert (lines[0] in stdout.splitlines()) == (expected == "pass")
 
 
 def test_at_least_ten_exercises_and_the_required_ones():
@@ -573,26 +571,6 @@ def test_a_copy_checks_itself_on_the_tests_it_has(tmp_path):
     assert "hidden" not in stat
 
 
-def test_the_keys_counts_are_the_checks(outcomes):
-    """The key's "N passed" (and "M in a student's own copy") of each implement-exercise is
-    what its check prints on the reference's bodies."""
-    _, key = exercises.handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
-    sections = {}
-    for part in re.split(r"^(?=## )", key, flags=re.M):
-        named = re.match(r"## \d+\. `([\w-]+)`", part)
-        if named:
-            sections[named[1]] = part
-    for exercise_id in IMPLEMENT:
-        stdout, _ = outcomes[f"reference {exercise_id}"]
-        printed = int(re.search(rf"exercise {exercise_id}: the checks pass \((\d+) passed",
-                                stdout)[1])
-        section = sections[exercise_id]
-        assert f'"{printed} passed"' in section, (exercise_id, printed)
-        own = re.search(r"\((\d+) in a student's own copy", section)
-        hidden = exercises.BY_ID[exercise_id].hidden
-        assert (int(own[1]) if own else None) == (printed - len(hidden) if hidden else None)
-
-
 def test_check_refuses_a_folder_that_is_not_a_copy(tmp_path, capsys):
     (tmp_path / "half").mkdir()
     (tmp_path / "half" / "ailrs.py").write_text("")
@@ -720,6 +698,39 @@ def test_an_experiment_says_which_exercises_its_runs_need(tmp_path):
     r = check("lidar-rays", folder)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "its runs need ars-update written first (still cut in this copy)" in r.stderr
+
+
+# The proof's verdicts (its runs started with the module's first test, in the background).
+@pytest.mark.parametrize("name, exercise_id, expected", CASES, ids=[c[0] for c in CASES])
+def test_each_check_passes_on_correct_answers_and_fails_on_a_blank_or_wrong_one(
+        outcomes, name, exercise_id, expected):
+    stdout, stderr = outcomes[name]
+    lines = [line for line in (stdout + stderr).splitlines()
+             if line.startswith(f"exercise {exercise_id}: ")]
+    assert len(lines) == 1, stdout + stderr
+    verdict = "pass" if expected == "pass" else "fail"
+    assert lines[0].startswith(f"exercise {exercise_id}: the checks {verdict} ("), lines[0]
+    assert (lines[0] in stdout.splitlines()) == (expected == "pass")
+
+
+def test_the_keys_counts_are_the_checks(outcomes):
+    """The key's "N passed" (and "M in a student's own copy") of each implement-exercise is
+    what its check prints on the reference's bodies."""
+    _, key = exercises.handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
+    sections = {}
+    for part in re.split(r"^(?=## )", key, flags=re.M):
+        named = re.match(r"## \d+\. `([\w-]+)`", part)
+        if named:
+            sections[named[1]] = part
+    for exercise_id in IMPLEMENT:
+        stdout, _ = outcomes[f"reference {exercise_id}"]
+        printed = int(re.search(rf"exercise {exercise_id}: the checks pass \((\d+) passed",
+                                stdout)[1])
+        section = sections[exercise_id]
+        assert f'"{printed} passed"' in section, (exercise_id, printed)
+        own = re.search(r"\((\d+) in a student's own copy", section)
+        hidden = exercises.BY_ID[exercise_id].hidden
+        assert (int(own[1]) if own else None) == (printed - len(hidden) if hidden else None)
 
 
 # ------------------------------------------------------------------ cheats
