@@ -10,7 +10,6 @@ Exit codes: 0 done, 1 the file system or training failed, 2 a bad argument or fi
 143 SIGTERM.
 """
 
-import concurrent.futures
 import os
 import shlex
 import shutil
@@ -25,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from in_process import run_here
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--n-directions", "2", "--top-k", "2", "--n-rays", "4", "--vehicles", "2",
         "--episode-seconds", "2", "--demo-episodes", "1", "--eval-episodes", "1",
@@ -34,7 +35,8 @@ ITERS = 2                                 # the reference run's length
 # `python driver.py MODE K LOG ARGS...` is `python ailrs.py ARGS...` with the project's one
 # write helper, expert.write_atomic, wrapped from outside (no hook in the code under test):
 # each call appends its file's name to LOG, and MODE acts at the K-th call. MODE "each" runs
-# the "MODE K LOG ARGS..." lines of the file K, each in a fork of this process (imports done).
+# the "MODE K LOG ARGS..." lines of the file K, each in a fork of this process (imports done,
+# the start of a `python ailrs.py` saved), its stderr in LOG.err, and prints their exit codes.
 DRIVER = r"""
 import multiprocessing, os, resource, runpy, shlex, signal, sys
 import numpy as np
@@ -115,8 +117,8 @@ else:
         if pid == 0:
             mode, k, log, *args = shlex.split(line)
             k = int(k)
-            null = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(null, 1)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+            os.dup2(os.open(log + ".err", os.O_WRONLY | os.O_CREAT | os.O_TRUNC), 2)
             try:
                 run(args)
             except SystemExit as stop:
@@ -131,6 +133,12 @@ def ailrs(*args, env=None, timeout=60):
     """`python ailrs.py ARGS` run from the repository's folder."""
     return subprocess.run([sys.executable, "ailrs.py", *map(str, args)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout, errors="replace")
+
+
+def here(*args, timeout=60):
+    """`python ailrs.py ARGS` run in this process (in_process.run_here): for what needs no
+    process of its own, a refusal, a run's files."""
+    return run_here("ailrs.py", *map(str, args), timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -231,40 +239,62 @@ def test_a_run_killed_after_any_write_resumes_to_the_same_numbers(driver, refere
     states = [k for k, name in enumerate(writes, 1) if name == "state.npz"]
     cases = [("crash", k) for k in range(len(writes) + 1)] + \
             [("tear", k) for k in (states[0], states[-1])]
-    (tmp_path / "cases").write_text("".join(
-        shlex.join([mode, str(k), str(tmp_path / f"log-{mode}-{k}"), "--iters", str(ITERS),
-                    "--workers", "1", "--out", str(tmp_path / f"{mode}-{k}"), *TINY]) + "\n"
-        for mode, k in cases))
-    r = drive(driver("each", tmp_path / "cases", log, *TINY), timeout=120)
-    assert r.stdout.split() == ["99"] * len(cases), (r.stdout, r.stderr[-3000:])
+    empty = [("crash", 0), ("tear", states[0])]               # no checkpoint yet
+    codes = forked(driver, tmp_path, [
+        [mode, k, tmp_path / f"log-{mode}-{k}", "--iters", ITERS, "--workers", 1,
+         "--out", tmp_path / f"{mode}-{k}", *TINY] for mode, k in cases])
+    assert codes == [99] * len(cases), (codes, [
+        (tmp_path / f"log-{mode}-{k}.err").read_text()[-1000:] for mode, k in cases])
 
-    def resumed(case):
+    before = {case: entries(tmp_path / "{}-{}".format(*case)) for case in cases}
+    resumable = [case for case in cases if case not in empty]
+    codes = forked(driver, tmp_path, [["count", 0, tmp_path / "resume-{}-{}".format(*case),
+                                       "--resume", tmp_path / "{}-{}".format(*case)]
+                                      for case in resumable])
+
+    def resumed(case, code):
         mode, k = case
         folder = tmp_path / f"{mode}-{k}"
-        before = entries(folder)
-        resumed = ailrs("--resume", folder)
-        if (mode, k) in (("crash", 0), ("tear", states[0])):   # no checkpoint yet
+        if case in empty:
             assert not (folder / "state.npz").exists()
-            one_line(resumed, 2, "state.npz")
-            assert entries(folder) == before
-            r = ailrs("--iters", ITERS, "--workers", 1, "--out", folder, *TINY)
+            one_line(here("--resume", folder), 2, "state.npz")
+            assert entries(folder) == before[case]
+            r = here("--iters", ITERS, "--workers", 1, "--out", folder, *TINY)
             if mode == "tear":                 # its temporary file: not a new folder
                 one_line(r, 2, folder)
-                assert entries(folder) == before
+                assert entries(folder) == before[case]
             else:                              # an empty folder: --out takes it, same run
-                assert before == {} and r.returncode == 0, r.stderr
+                assert before[case] == {} and r.returncode == 0, r.stderr
                 assert_same_run(folder, reference)
             return
-        assert resumed.returncode == 0, resumed.stderr[-2000:]
+        assert code == 0, (tmp_path / f"resume-{mode}-{k}.err").read_text()[-2000:]
         assert_same_run(folder, reference)
         assert iteration(folder) == ITERS
         assert {"state.npz", "policy.npz", "results.json"} <= set(os.listdir(folder))
 
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        failed = [f"{mode} {k} ({writes[k - 1] if k else 'before any write'}): {error!r}"
-                  for (mode, k), error in zip(cases, pool.map(
-                      lambda case: catch(resumed, case), cases)) if error]
+    codes = dict(zip(resumable, codes))
+    failed = [f"{mode} {k} ({writes[k - 1] if k else 'before any write'}): {error!r}"
+              for mode, k in cases
+              if (error := catch(resumed, (mode, k), codes.get((mode, k))))]
     assert not failed, "\n".join(failed)
+
+
+def forked(driver, tmp_path, runs):
+    """The exit codes of `python ailrs.py ARGS` for each [MODE, K, LOG, *ARGS] of `runs` (its
+    stderr in LOG.err), each a fork of one of two driver processes that share them out."""
+    procs = []
+    for half in (0, 1):
+        lines = tmp_path / f"lines-{len(list(tmp_path.iterdir()))}"
+        lines.write_text("".join(shlex.join(map(str, run)) + "\n" for run in runs[half::2]))
+        procs.append(subprocess.Popen(driver("each", lines, os.devnull), cwd=ROOT, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    outputs = [proc.communicate(timeout=120) for proc in procs]
+    for proc, (_, stderr) in zip(procs, outputs):
+        assert proc.returncode == 0, stderr[-3000:]
+    halves = [[int(code) for code in stdout.split()] for stdout, _ in outputs]
+    codes = [None] * len(runs)
+    codes[0::2], codes[1::2] = halves
+    return codes
 
 
 def catch(function, *args):
