@@ -1,6 +1,8 @@
 """The guarantees of README's "Threat model", each tested by its outcome through the command
-line: `python ailrs.py ...` in a subprocess with tiny settings, its exit code, its one line on
-stderr and what is then on disk. None of these tests knows how a guarantee is made.
+line: `python ailrs.py ...` with tiny settings, its exit code, its one line on stderr and what
+is then on disk. None of these tests knows how a guarantee is made. What is about a process
+(signals, kills, workers, start methods, memory limits, an output encoding) runs in a process of
+its own; a refusal or a run's files run the same entry point in this process (run_here).
 
 The crash test proves the checkpoint as SQLite proves its journal: a short run is killed
 (os._exit, no cleanup) at each write in turn, and every one of those runs, resumed, ends bit
@@ -409,13 +411,13 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         assert wait_for((folder / "progress.csv").exists, 60)
-        one_line(ailrs("--resume", folder, "--iters", 3), 1, folder)
+        one_line(here("--resume", folder, "--iters", 3), 1, folder)
         assert first.poll() is None            # the first writer goes on
     finally:
         first.kill()
         first.communicate()
     # Its writer dead, the folder is free at once: nothing stale is left to judge.
-    r = ailrs("--resume", folder, "--iters", iteration(folder) + 1)
+    r = here("--resume", folder, "--iters", iteration(folder) + 1)
     assert r.returncode == 0, r.stderr
 
 
@@ -434,7 +436,7 @@ def test_an_out_that_exists_is_refused_in_one_line_and_left(tmp_path, reference,
     else:
         out.symlink_to(user if kind == "a link to a file" else tmp_path / "missing")
     before = entries(tmp_path)
-    one_line(ailrs("--iters", 1, "--workers", 1, "--out", out, *TINY), 2, out)
+    one_line(here("--iters", 1, "--workers", 1, "--out", out, *TINY), 2, out)
     assert entries(tmp_path) == before
 
 
@@ -450,14 +452,12 @@ def plant_links(folder, elsewhere):
 def test_links_planted_in_a_run_folder_are_never_written_through(run_copy, tmp_path):
     users = plant_links(run_copy, tmp_path / "users")
     for args in (["--resume", run_copy, "--iters", ITERS + 1], ["--eval", run_copy]):
-        r = ailrs(*args)
+        r = here(*args)
         assert r.returncode in (0, 1, 2) and "Traceback" not in r.stderr, r.stderr
         assert entries(tmp_path / "users") == users
     demos = tmp_path / "demos.npz"             # expert.py's --out never replaces a file
     demos.symlink_to(tmp_path / "users" / "demos.npz")
-    r = subprocess.run([sys.executable, "expert.py", "--episodes", "1", "--n-rays", "4",
-                        "--out", str(demos)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=60)
+    r = run_here("expert.py", "--episodes", "1", "--n-rays", "4", "--out", demos, timeout=60)
     assert r.returncode != 0
     one_line(r, r.returncode, "demos.npz")
     assert entries(tmp_path / "users") == users and demos.is_symlink()
@@ -466,7 +466,7 @@ def test_links_planted_in_a_run_folder_are_never_written_through(run_copy, tmp_p
 # ------------------------------------------------------------------ state.npz, the one truth
 def report(folder):
     """--eval's table and figures: the rows of expert, ailrs and bc."""
-    r = ailrs("--eval", folder)
+    r = here("--eval", folder)
     assert r.returncode == 0, r.stderr
     rows = [line for line in r.stdout.splitlines()
             if line.split()[:1] in (["expert"], ["ailrs"], ["bc"])]
@@ -477,7 +477,7 @@ def report(folder):
 def test_eval_reports_the_checkpoints_policy_whatever_else_the_folder_holds(run_copy,
                                                                            tmp_path):
     other = tmp_path / "other"                 # another run of the same sizes, another seed
-    r = ailrs("--iters", ITERS, "--workers", 1, "--seed", 1, "--out", other, *TINY)
+    r = here("--iters", ITERS, "--workers", 1, "--seed", 1, "--out", other, *TINY)
     assert r.returncode == 0, r.stderr
     expected = report(run_copy)
     assert report(other) != expected           # the two runs' reports differ
@@ -519,21 +519,21 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_and_left(run_copy, how, mod
     damage(run_copy / "state.npz", how)
     before = entries(run_copy)
     args = [mode, run_copy] + (["--iters", ITERS + 1] if mode == "--resume" else [])
-    one_line(ailrs(*args, timeout=30), 2, "state.npz")
+    one_line(here(*args, timeout=30), 2, "state.npz")
     assert entries(run_copy) == before
 
 
 @pytest.mark.parametrize("flag", [["--seed", "3"], ["--n-rays", "8"]])
 def test_resume_refuses_to_change_a_setting_in_one_line(run_copy, flag):
     before = entries(run_copy)
-    line = one_line(ailrs("--resume", run_copy, "--iters", ITERS + 1, *flag), 2)
+    line = one_line(here("--resume", run_copy, "--iters", ITERS + 1, *flag), 2)
     assert flag[0] in line or flag[0][2:].replace("-", "_") in line, line
     assert entries(run_copy) == before
 
 
 def test_resume_may_change_iters_and_workers_and_gives_the_same_run(reference, tmp_path):
     folder = tmp_path / "run"
-    assert ailrs("--iters", 1, "--workers", 1, "--out", folder, *TINY).returncode == 0
+    assert here("--iters", 1, "--workers", 1, "--out", folder, *TINY).returncode == 0
     r = ailrs("--resume", folder, "--iters", ITERS, "--workers", 2)
     assert r.returncode == 0, r.stderr
     assert_same_run(folder, reference)
