@@ -16,6 +16,7 @@ from drives import default_drives
 from highway import (ACCELERATE, ACTION_NAMES, CAR_LENGTH, DECELERATE, KEEP, KMH, LEFT, RIGHT,
                      Highway, HighwayBatch, idm_acceleration, mobil_gain, mobil_incentive,
                      mobil_safety_criterion, observation_extras, paper_reward)
+from in_process import run_here
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -544,12 +545,11 @@ def test_ansi_render():
 
 
 def test_demo_runs():
-    out = subprocess.run([sys.executable, "highway.py", "--seconds", "3", "--fps", "0"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    # `python highway.py`'s entry point, run in this process (no process of its own needed).
+    out = run_here("highway.py", "--seconds", "3", "--fps", "0", timeout=60)
     assert out.returncode == 0, out.stderr
     assert "episode over" in out.stdout and "E" in out.stdout
-    bad = subprocess.run([sys.executable, "highway.py", "--seconds", "-1"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=60)
+    bad = run_here("highway.py", "--seconds", "-1", timeout=60)
     assert bad.returncode == 2 and "seconds" in bad.stderr
 
 
