@@ -1,6 +1,6 @@
 """`python ailrs.py` end to end on a tiny budget: run folder, resume, workers, bad input (Ctrl-C
-and SIGTERM during training: test_faults.py). The run every test reads, the 2 workers' run and
---help start `python ailrs.py`; the others run its entry point in this process (run_here)."""
+and SIGTERM during training: test_faults.py). The run every test reads and the 2 workers' run
+start `python ailrs.py`; the others run its entry point in this process (run_here)."""
 
 import json
 import subprocess
@@ -165,7 +165,7 @@ def test_a_used_run_folder_is_not_overwritten(tiny_run):
 
 
 def test_help_names_every_paper_symbol():
-    r = run("--help")
+    r = here("--help")
     assert r.returncode == 0
     for text in ("N: random directions", "K: number of best", "α: the ARS", "ν: scale", "Max Iteration"):
         assert text in r.stdout
