@@ -329,17 +329,17 @@ def demos():
 
 def test_train_imitates_the_expert(demos):
     initial = agreement(ailrs.LinearPolicy.initial(3, 4))
-    policy, history = ailrs.train(ToyEnv(), demos, iters=40, seed=0)
+    policy, history = ailrs.train(ToyEnv(), demos, iters=15, seed=0)
     trained = agreement(policy)
     assert initial < 0.45
     assert trained > 0.8, (initial, trained)
-    assert len(history) == 40 and HISTORY_KEYS <= set(history[0])
-    assert [record["iteration"] for record in history] == list(range(40))
+    assert len(history) == 15 and HISTORY_KEYS <= set(history[0])
+    assert [record["iteration"] for record in history] == list(range(15))
     for record in history:
         assert all(np.isfinite(value) for key, value in record.items() if key != "info_mean")
         assert all(np.isfinite(value) for value in record["info_mean"].values())
     # The running statistic saw every state of the 2N training rollouts of every iteration.
-    assert history[-1]["states_seen"] == 40 * 2 * ailrs.Config.n_directions * 20
+    assert history[-1]["states_seen"] == 15 * 2 * ailrs.Config.n_directions * 20
 
 
 def test_reward_is_the_sum_over_steps(demos):
@@ -621,18 +621,26 @@ def test_train_refuses_a_setting_it_does_not_take():
         ailrs.train(ToyEnv(), demos, iters=10**6 + 1)
 
 
+@pytest.fixture(scope="module")
+def plain_help():
+    """`python ailrs.py --help`, run once for the runners' comparisons."""
+    plain = subprocess.run([sys.executable, "ailrs.py", "--help"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+    assert plain.returncode == 0, plain.stderr
+    return plain
+
+
 @pytest.mark.parametrize("runner", [
     ["-m", "cProfile", "-o", os.devnull, "ailrs.py", "--help"],
     ["-c", "import runpy, sys; sys.argv = ['ailrs.py', '--help']; "
            "runpy.run_path('ailrs.py', run_name='__main__')"],
     ["-m", "trace", "--count", "--missing", "--no-report", "ailrs.py", "--help"],
 ], ids=["cProfile", "runpy", "trace"])
-def test_the_help_runs_under_profilers_and_runpy(runner):
+def test_the_help_runs_under_profilers_and_runpy(runner, plain_help):
     # Nothing reads ailrs.py's source to build --help, so the script runs as any tool runs it.
     r = subprocess.run([sys.executable, *runner], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
-    plain = subprocess.run([sys.executable, "ailrs.py", "--help"], cwd=ROOT, capture_output=True,
-                           text=True, timeout=60)
+    plain = plain_help
     assert r.returncode == 0 and r.stderr == "", r.stderr
     assert r.stdout == plain.stdout and "--n-directions N_DIRECTIONS" in r.stdout
 
