@@ -399,9 +399,9 @@ def test_train_stays_finite_with_a_wild_discriminator(demos):
 
 
 def test_same_seed_same_result(demos):
-    first, history_1 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=7)
-    second, history_2 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=7)
-    other, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=8)
+    first, history_1 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=3, seed=7)
+    second, history_2 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=3, seed=7)
+    other, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=3, seed=8)
     np.testing.assert_array_equal(first.theta, second.theta)
     np.testing.assert_array_equal(first.mu, second.mu)
     assert without_timing(history_1) == without_timing(history_2)

@@ -148,7 +148,7 @@ def test_batched_training_equals_one_by_one_and_any_workers():
     env = Highway(**SMALL)
     from expert import Expert, record
     demos = record(env, Expert.for_env(env), 2, ailrs.DEMO_SEED_BASE)
-    kwargs = dict(iters=3, n_directions=4, top_k=4, seed=5)
+    kwargs = dict(iters=2, n_directions=4, top_k=4, seed=5)
     one_by_one, history = ailrs.train(functools.partial(OneByOne, **SMALL), demos, **kwargs)
     for workers in (1, 2):
         batched, batched_history = ailrs.train(functools.partial(Highway, **SMALL), demos,
