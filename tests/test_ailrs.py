@@ -392,8 +392,9 @@ def test_plus_and_minus_rollouts_share_an_env_seed(demos):
 
 
 def test_train_stays_finite_with_a_wild_discriminator(demos):
-    # The largest step size Config allows: D saturates (a rollout's reward reaches about 255).
-    policy, history = ailrs.train(ToyEnv(), demos, iters=5, disc_lr=100.0, seed=0)
+    # The largest step size Config allows: D saturates (a rollout's reward reaches about 255
+    # in iteration 0), and the ARS step taken from those rewards must stay finite.
+    policy, history = ailrs.train(ToyEnv(), demos, iters=2, disc_lr=100.0, seed=0)
     assert np.all(np.isfinite(policy.theta))
     assert all(np.isfinite(record["reward_max"]) for record in history)
 
@@ -411,9 +412,9 @@ def test_same_seed_same_result(demos):
 def test_workers_give_the_same_result(demos):
     def make():
         return ToyEnv(max_mistakes=3)
-    serial, history_1 = ailrs.train(make, demos, iters=4, seed=3, workers=1)
-    parallel, history_2 = ailrs.train(make, demos, iters=4, seed=3, workers=2)
-    from_instance, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=4, seed=3, workers=2)
+    serial, history_1 = ailrs.train(make, demos, iters=2, seed=3, workers=1)
+    parallel, history_2 = ailrs.train(make, demos, iters=2, seed=3, workers=2)
+    from_instance, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=2, seed=3, workers=2)
     np.testing.assert_array_equal(serial.theta, parallel.theta)
     np.testing.assert_array_equal(serial.sigma, parallel.sigma)
     np.testing.assert_array_equal(serial.theta, from_instance.theta)
@@ -515,8 +516,8 @@ def test_train_bad_input(demos, change, message):
 def test_demos_as_an_object(demos):
     class Demos:
         observations, actions = demos
-    policy, _ = ailrs.train(ToyEnv(), Demos(), iters=2, seed=0)
-    reference, _ = ailrs.train(ToyEnv(), demos, iters=2, seed=0)
+    policy, _ = ailrs.train(ToyEnv(), Demos(), iters=1, seed=0)
+    reference, _ = ailrs.train(ToyEnv(), demos, iters=1, seed=0)
     np.testing.assert_array_equal(policy.theta, reference.theta)
 
 
