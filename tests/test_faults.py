@@ -248,7 +248,7 @@ def test_a_run_killed_after_any_write_resumes_to_the_same_numbers(driver, refere
     assert codes == [99] * len(cases), (codes, [
         (tmp_path / f"log-{mode}-{k}.err").read_text()[-1000:] for mode, k in cases])
 
-    before = {case: entries(tmp_path / "{}-{}".format(*case)) for case in cases}
+    before = {case: entries(tmp_path / "{}-{}".format(*case)) for case in empty}
     resumable = [case for case in cases if case not in empty]
     codes = forked(driver, tmp_path, [["count", 0, tmp_path / "resume-{}-{}".format(*case),
                                        "--resume", tmp_path / "{}-{}".format(*case)]
@@ -286,7 +286,7 @@ def forked(driver, tmp_path, runs):
     stderr in LOG.err), each a fork of one of two driver processes that share them out."""
     procs = []
     for half in (0, 1):
-        lines = tmp_path / f"lines-{len(list(tmp_path.iterdir()))}"
+        lines = tmp_path / f"lines-{runs[0][0]}-{half}"          # one file per MODE, half
         lines.write_text("".join(shlex.join(map(str, run)) + "\n" for run in runs[half::2]))
         procs.append(subprocess.Popen(driver("each", lines, os.devnull), cwd=ROOT, text=True,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE))
