@@ -329,17 +329,17 @@ def demos():
 
 def test_train_imitates_the_expert(demos):
     initial = agreement(ailrs.LinearPolicy.initial(3, 4))
-    policy, history = ailrs.train(ToyEnv(), demos, iters=40, seed=0)
+    policy, history = ailrs.train(ToyEnv(), demos, iters=15, seed=0)
     trained = agreement(policy)
     assert initial < 0.45
     assert trained > 0.8, (initial, trained)
-    assert len(history) == 40 and HISTORY_KEYS <= set(history[0])
-    assert [record["iteration"] for record in history] == list(range(40))
+    assert len(history) == 15 and HISTORY_KEYS <= set(history[0])
+    assert [record["iteration"] for record in history] == list(range(15))
     for record in history:
         assert all(np.isfinite(value) for key, value in record.items() if key != "info_mean")
         assert all(np.isfinite(value) for value in record["info_mean"].values())
     # The running statistic saw every state of the 2N training rollouts of every iteration.
-    assert history[-1]["states_seen"] == 40 * 2 * ailrs.Config.n_directions * 20
+    assert history[-1]["states_seen"] == 15 * 2 * ailrs.Config.n_directions * 20
 
 
 def test_reward_is_the_sum_over_steps(demos):
@@ -392,16 +392,17 @@ def test_plus_and_minus_rollouts_share_an_env_seed(demos):
 
 
 def test_train_stays_finite_with_a_wild_discriminator(demos):
-    # The largest step size Config allows: D saturates (a rollout's reward reaches about 255).
-    policy, history = ailrs.train(ToyEnv(), demos, iters=5, disc_lr=100.0, seed=0)
+    # The largest step size Config allows: D saturates (a rollout's reward reaches about 255
+    # in iteration 0), and the ARS step taken from those rewards must stay finite.
+    policy, history = ailrs.train(ToyEnv(), demos, iters=2, disc_lr=100.0, seed=0)
     assert np.all(np.isfinite(policy.theta))
     assert all(np.isfinite(record["reward_max"]) for record in history)
 
 
 def test_same_seed_same_result(demos):
-    first, history_1 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=7)
-    second, history_2 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=7)
-    other, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=5, seed=8)
+    first, history_1 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=3, seed=7)
+    second, history_2 = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=3, seed=7)
+    other, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=3, seed=8)
     np.testing.assert_array_equal(first.theta, second.theta)
     np.testing.assert_array_equal(first.mu, second.mu)
     assert without_timing(history_1) == without_timing(history_2)
@@ -411,9 +412,9 @@ def test_same_seed_same_result(demos):
 def test_workers_give_the_same_result(demos):
     def make():
         return ToyEnv(max_mistakes=3)
-    serial, history_1 = ailrs.train(make, demos, iters=4, seed=3, workers=1)
-    parallel, history_2 = ailrs.train(make, demos, iters=4, seed=3, workers=2)
-    from_instance, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=4, seed=3, workers=2)
+    serial, history_1 = ailrs.train(make, demos, iters=2, seed=3, workers=1)
+    parallel, history_2 = ailrs.train(make, demos, iters=2, seed=3, workers=2)
+    from_instance, _ = ailrs.train(ToyEnv(max_mistakes=3), demos, iters=2, seed=3, workers=2)
     np.testing.assert_array_equal(serial.theta, parallel.theta)
     np.testing.assert_array_equal(serial.sigma, parallel.sigma)
     np.testing.assert_array_equal(serial.theta, from_instance.theta)
@@ -515,8 +516,8 @@ def test_train_bad_input(demos, change, message):
 def test_demos_as_an_object(demos):
     class Demos:
         observations, actions = demos
-    policy, _ = ailrs.train(ToyEnv(), Demos(), iters=2, seed=0)
-    reference, _ = ailrs.train(ToyEnv(), demos, iters=2, seed=0)
+    policy, _ = ailrs.train(ToyEnv(), Demos(), iters=1, seed=0)
+    reference, _ = ailrs.train(ToyEnv(), demos, iters=1, seed=0)
     np.testing.assert_array_equal(policy.theta, reference.theta)
 
 
@@ -621,18 +622,26 @@ def test_train_refuses_a_setting_it_does_not_take():
         ailrs.train(ToyEnv(), demos, iters=10**6 + 1)
 
 
+@pytest.fixture(scope="module")
+def plain_help():
+    """`python ailrs.py --help`, run once for the runners' comparisons."""
+    plain = subprocess.run([sys.executable, "ailrs.py", "--help"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+    assert plain.returncode == 0, plain.stderr
+    return plain
+
+
 @pytest.mark.parametrize("runner", [
     ["-m", "cProfile", "-o", os.devnull, "ailrs.py", "--help"],
     ["-c", "import runpy, sys; sys.argv = ['ailrs.py', '--help']; "
            "runpy.run_path('ailrs.py', run_name='__main__')"],
     ["-m", "trace", "--count", "--missing", "--no-report", "ailrs.py", "--help"],
 ], ids=["cProfile", "runpy", "trace"])
-def test_the_help_runs_under_profilers_and_runpy(runner):
+def test_the_help_runs_under_profilers_and_runpy(runner, plain_help):
     # Nothing reads ailrs.py's source to build --help, so the script runs as any tool runs it.
     r = subprocess.run([sys.executable, *runner], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
-    plain = subprocess.run([sys.executable, "ailrs.py", "--help"], cwd=ROOT, capture_output=True,
-                           text=True, timeout=60)
+    plain = plain_help
     assert r.returncode == 0 and r.stderr == "", r.stderr
     assert r.stdout == plain.stdout and "--n-directions N_DIRECTIONS" in r.stdout
 

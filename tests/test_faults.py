@@ -1,6 +1,8 @@
 """The guarantees of README's "Threat model", each tested by its outcome through the command
-line: `python ailrs.py ...` in a subprocess with tiny settings, its exit code, its one line on
-stderr and what is then on disk. None of these tests knows how a guarantee is made.
+line: `python ailrs.py ...` with tiny settings, its exit code, its one line on stderr and what
+is then on disk. None of these tests knows how a guarantee is made. What is about a process
+(signals, kills, workers, start methods, memory limits, an output encoding) runs in a process of
+its own; a refusal or a run's files run the same entry point in this process (run_here).
 
 The crash test proves the checkpoint as SQLite proves its journal: a short run is killed
 (os._exit, no cleanup) at each write in turn, and every one of those runs, resumed, ends bit
@@ -10,7 +12,6 @@ Exit codes: 0 done, 1 the file system or training failed, 2 a bad argument or fi
 143 SIGTERM.
 """
 
-import concurrent.futures
 import os
 import shlex
 import shutil
@@ -25,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from in_process import run_here
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--n-directions", "2", "--top-k", "2", "--n-rays", "4", "--vehicles", "2",
         "--episode-seconds", "2", "--demo-episodes", "1", "--eval-episodes", "1",
@@ -34,7 +37,8 @@ ITERS = 2                                 # the reference run's length
 # `python driver.py MODE K LOG ARGS...` is `python ailrs.py ARGS...` with the project's one
 # write helper, expert.write_atomic, wrapped from outside (no hook in the code under test):
 # each call appends its file's name to LOG, and MODE acts at the K-th call. MODE "each" runs
-# the "MODE K LOG ARGS..." lines of the file K, each in a fork of this process (imports done).
+# the "MODE K LOG ARGS..." lines of the file K, each in a fork of this process (imports done,
+# the start of a `python ailrs.py` saved), its stderr in LOG.err, and prints their exit codes.
 DRIVER = r"""
 import multiprocessing, os, resource, runpy, shlex, signal, sys
 import numpy as np
@@ -115,8 +119,8 @@ else:
         if pid == 0:
             mode, k, log, *args = shlex.split(line)
             k = int(k)
-            null = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(null, 1)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+            os.dup2(os.open(log + ".err", os.O_WRONLY | os.O_CREAT | os.O_TRUNC), 2)
             try:
                 run(args)
             except SystemExit as stop:
@@ -131,6 +135,12 @@ def ailrs(*args, env=None, timeout=60):
     """`python ailrs.py ARGS` run from the repository's folder."""
     return subprocess.run([sys.executable, "ailrs.py", *map(str, args)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout, errors="replace")
+
+
+def here(*args, timeout=60):
+    """`python ailrs.py ARGS` run in this process (in_process.run_here): for what needs no
+    process of its own, a refusal, a run's files."""
+    return run_here("ailrs.py", *map(str, args), timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -231,40 +241,62 @@ def test_a_run_killed_after_any_write_resumes_to_the_same_numbers(driver, refere
     states = [k for k, name in enumerate(writes, 1) if name == "state.npz"]
     cases = [("crash", k) for k in range(len(writes) + 1)] + \
             [("tear", k) for k in (states[0], states[-1])]
-    (tmp_path / "cases").write_text("".join(
-        shlex.join([mode, str(k), str(tmp_path / f"log-{mode}-{k}"), "--iters", str(ITERS),
-                    "--workers", "1", "--out", str(tmp_path / f"{mode}-{k}"), *TINY]) + "\n"
-        for mode, k in cases))
-    r = drive(driver("each", tmp_path / "cases", log, *TINY), timeout=120)
-    assert r.stdout.split() == ["99"] * len(cases), (r.stdout, r.stderr[-3000:])
+    empty = [("crash", 0), ("tear", states[0])]               # no checkpoint yet
+    codes = forked(driver, tmp_path, [
+        [mode, k, tmp_path / f"log-{mode}-{k}", "--iters", ITERS, "--workers", 1,
+         "--out", tmp_path / f"{mode}-{k}", *TINY] for mode, k in cases])
+    assert codes == [99] * len(cases), (codes, [
+        (tmp_path / f"log-{mode}-{k}.err").read_text()[-1000:] for mode, k in cases])
 
-    def resumed(case):
+    before = {case: entries(tmp_path / "{}-{}".format(*case)) for case in empty}
+    resumable = [case for case in cases if case not in empty]
+    codes = forked(driver, tmp_path, [["count", 0, tmp_path / "resume-{}-{}".format(*case),
+                                       "--resume", tmp_path / "{}-{}".format(*case)]
+                                      for case in resumable])
+
+    def resumed(case, code):
         mode, k = case
         folder = tmp_path / f"{mode}-{k}"
-        before = entries(folder)
-        resumed = ailrs("--resume", folder)
-        if (mode, k) in (("crash", 0), ("tear", states[0])):   # no checkpoint yet
+        if case in empty:
             assert not (folder / "state.npz").exists()
-            one_line(resumed, 2, "state.npz")
-            assert entries(folder) == before
-            r = ailrs("--iters", ITERS, "--workers", 1, "--out", folder, *TINY)
+            one_line(here("--resume", folder), 2, "state.npz")
+            assert entries(folder) == before[case]
+            r = here("--iters", ITERS, "--workers", 1, "--out", folder, *TINY)
             if mode == "tear":                 # its temporary file: not a new folder
                 one_line(r, 2, folder)
-                assert entries(folder) == before
+                assert entries(folder) == before[case]
             else:                              # an empty folder: --out takes it, same run
-                assert before == {} and r.returncode == 0, r.stderr
+                assert before[case] == {} and r.returncode == 0, r.stderr
                 assert_same_run(folder, reference)
             return
-        assert resumed.returncode == 0, resumed.stderr[-2000:]
+        assert code == 0, (tmp_path / f"resume-{mode}-{k}.err").read_text()[-2000:]
         assert_same_run(folder, reference)
         assert iteration(folder) == ITERS
         assert {"state.npz", "policy.npz", "results.json"} <= set(os.listdir(folder))
 
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        failed = [f"{mode} {k} ({writes[k - 1] if k else 'before any write'}): {error!r}"
-                  for (mode, k), error in zip(cases, pool.map(
-                      lambda case: catch(resumed, case), cases)) if error]
+    codes = dict(zip(resumable, codes))
+    failed = [f"{mode} {k} ({writes[k - 1] if k else 'before any write'}): {error!r}"
+              for mode, k in cases
+              if (error := catch(resumed, (mode, k), codes.get((mode, k))))]
     assert not failed, "\n".join(failed)
+
+
+def forked(driver, tmp_path, runs):
+    """The exit codes of `python ailrs.py ARGS` for each [MODE, K, LOG, *ARGS] of `runs` (its
+    stderr in LOG.err), each a fork of one of two driver processes that share them out."""
+    procs = []
+    for half in (0, 1):
+        lines = tmp_path / f"lines-{runs[0][0]}-{half}"          # one file per MODE, half
+        lines.write_text("".join(shlex.join(map(str, run)) + "\n" for run in runs[half::2]))
+        procs.append(subprocess.Popen(driver("each", lines, os.devnull), cwd=ROOT, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    outputs = [proc.communicate(timeout=120) for proc in procs]
+    for proc, (_, stderr) in zip(procs, outputs):
+        assert proc.returncode == 0, stderr[-3000:]
+    halves = [[int(code) for code in stdout.split()] for stdout, _ in outputs]
+    codes = [None] * len(runs)
+    codes[0::2], codes[1::2] = halves
+    return codes
 
 
 def catch(function, *args):
@@ -379,13 +411,13 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         assert wait_for((folder / "progress.csv").exists, 60)
-        one_line(ailrs("--resume", folder, "--iters", 3), 1, folder)
+        one_line(here("--resume", folder, "--iters", 3), 1, folder)
         assert first.poll() is None            # the first writer goes on
     finally:
         first.kill()
         first.communicate()
     # Its writer dead, the folder is free at once: nothing stale is left to judge.
-    r = ailrs("--resume", folder, "--iters", iteration(folder) + 1)
+    r = here("--resume", folder, "--iters", iteration(folder) + 1)
     assert r.returncode == 0, r.stderr
 
 
@@ -404,7 +436,7 @@ def test_an_out_that_exists_is_refused_in_one_line_and_left(tmp_path, reference,
     else:
         out.symlink_to(user if kind == "a link to a file" else tmp_path / "missing")
     before = entries(tmp_path)
-    one_line(ailrs("--iters", 1, "--workers", 1, "--out", out, *TINY), 2, out)
+    one_line(here("--iters", 1, "--workers", 1, "--out", out, *TINY), 2, out)
     assert entries(tmp_path) == before
 
 
@@ -420,14 +452,12 @@ def plant_links(folder, elsewhere):
 def test_links_planted_in_a_run_folder_are_never_written_through(run_copy, tmp_path):
     users = plant_links(run_copy, tmp_path / "users")
     for args in (["--resume", run_copy, "--iters", ITERS + 1], ["--eval", run_copy]):
-        r = ailrs(*args)
+        r = here(*args)
         assert r.returncode in (0, 1, 2) and "Traceback" not in r.stderr, r.stderr
         assert entries(tmp_path / "users") == users
     demos = tmp_path / "demos.npz"             # expert.py's --out never replaces a file
     demos.symlink_to(tmp_path / "users" / "demos.npz")
-    r = subprocess.run([sys.executable, "expert.py", "--episodes", "1", "--n-rays", "4",
-                        "--out", str(demos)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=60)
+    r = run_here("expert.py", "--episodes", "1", "--n-rays", "4", "--out", demos, timeout=60)
     assert r.returncode != 0
     one_line(r, r.returncode, "demos.npz")
     assert entries(tmp_path / "users") == users and demos.is_symlink()
@@ -436,7 +466,7 @@ def test_links_planted_in_a_run_folder_are_never_written_through(run_copy, tmp_p
 # ------------------------------------------------------------------ state.npz, the one truth
 def report(folder):
     """--eval's table and figures: the rows of expert, ailrs and bc."""
-    r = ailrs("--eval", folder)
+    r = here("--eval", folder)
     assert r.returncode == 0, r.stderr
     rows = [line for line in r.stdout.splitlines()
             if line.split()[:1] in (["expert"], ["ailrs"], ["bc"])]
@@ -447,7 +477,7 @@ def report(folder):
 def test_eval_reports_the_checkpoints_policy_whatever_else_the_folder_holds(run_copy,
                                                                            tmp_path):
     other = tmp_path / "other"                 # another run of the same sizes, another seed
-    r = ailrs("--iters", ITERS, "--workers", 1, "--seed", 1, "--out", other, *TINY)
+    r = here("--iters", ITERS, "--workers", 1, "--seed", 1, "--out", other, *TINY)
     assert r.returncode == 0, r.stderr
     expected = report(run_copy)
     assert report(other) != expected           # the two runs' reports differ
@@ -489,21 +519,21 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_and_left(run_copy, how, mod
     damage(run_copy / "state.npz", how)
     before = entries(run_copy)
     args = [mode, run_copy] + (["--iters", ITERS + 1] if mode == "--resume" else [])
-    one_line(ailrs(*args, timeout=30), 2, "state.npz")
+    one_line(here(*args, timeout=30), 2, "state.npz")
     assert entries(run_copy) == before
 
 
 @pytest.mark.parametrize("flag", [["--seed", "3"], ["--n-rays", "8"]])
 def test_resume_refuses_to_change_a_setting_in_one_line(run_copy, flag):
     before = entries(run_copy)
-    line = one_line(ailrs("--resume", run_copy, "--iters", ITERS + 1, *flag), 2)
+    line = one_line(here("--resume", run_copy, "--iters", ITERS + 1, *flag), 2)
     assert flag[0] in line or flag[0][2:].replace("-", "_") in line, line
     assert entries(run_copy) == before
 
 
 def test_resume_may_change_iters_and_workers_and_gives_the_same_run(reference, tmp_path):
     folder = tmp_path / "run"
-    assert ailrs("--iters", 1, "--workers", 1, "--out", folder, *TINY).returncode == 0
+    assert here("--iters", 1, "--workers", 1, "--out", folder, *TINY).returncode == 0
     r = ailrs("--resume", folder, "--iters", ITERS, "--workers", 2)
     assert r.returncode == 0, r.stderr
     assert_same_run(folder, reference)
