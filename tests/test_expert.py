@@ -271,16 +271,23 @@ def test_write_atomic_writes_and_replaces(tmp_path):
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask   # open()'s mode, not mkstemp's
 
 
-@pytest.mark.parametrize("kind", ["file", "symlink", "dangling symlink", "folder"])
-def test_write_atomic_exclusive_refuses_any_existing_path(tmp_path, kind):
-    target, path = tmp_path / "target", tmp_path / "out"
+def existing(path, kind, target):
+    """Make `path` an existing thing of `kind` (a link points at `target`, which holds b"keep")."""
     target.write_bytes(b"keep")
     if kind == "file":
         path.write_bytes(b"keep")
     elif kind == "folder":
         path.mkdir()
+    elif kind == "fifo":
+        os.mkfifo(path)
     else:
-        path.symlink_to(target if kind == "symlink" else tmp_path / "nowhere")
+        path.symlink_to(target if kind == "symlink" else target.parent / "nowhere")
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink", "dangling symlink", "folder"])
+def test_write_atomic_exclusive_refuses_any_existing_path(tmp_path, kind):
+    target, path = tmp_path / "target", tmp_path / "out"
+    existing(path, kind, target)
     before = sorted(os.listdir(tmp_path))
     with pytest.raises(FileExistsError) as error:
         write_atomic(path, writing(b"new"), exclusive=True)
@@ -401,15 +408,7 @@ def test_cli_bad_arguments_exit_2_with_one_line(args, match):
 @pytest.mark.parametrize("kind", ["file", "symlink", "fifo", "folder"])
 def test_cli_never_overwrites_an_existing_out(tmp_path, kind):
     out, target = tmp_path / "d.npz", tmp_path / "target"
-    target.write_bytes(b"keep")
-    if kind == "file":
-        out.write_bytes(b"keep")
-    elif kind == "symlink":
-        out.symlink_to(target)
-    elif kind == "fifo":
-        os.mkfifo(out)
-    else:
-        out.mkdir()
+    existing(out, kind, target)
     before = sorted(os.listdir(tmp_path))
     r = run_cli_here("--episodes", "1", "--out", str(out))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
