@@ -105,9 +105,9 @@ class Lidar:
     def scan_reference(self, space, position, heading, exclude=0, moved=()):
         """The same scan as `scan` through pymunk's public ``Space.segment_query_first``
         (slower): one query a ray, from the sensor to ``ray_ends(position, heading)[k]``,
-        reading the first hit's distance (its ``alpha``, the fraction of the ray travelled, times
-        ``max_range``), or ``max_range`` where the ray hits nothing. Through the public API only
-        (the lidar-scan exercise): neither `scan_many` nor its C calls."""
+        reading the nearest hit's distance (its ``alpha``, the fraction of the ray travelled,
+        times ``max_range``), or ``max_range`` where the ray hits nothing. Through the public API
+        (the lidar-scan exercise): `scan_many` scans with this where pymunk lacks its C call."""
         for body in moved:
             space.reindex_shapes_for_body(body)
         ray_filter = self._filter(exclude)

@@ -89,7 +89,8 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
                     "test_running_stat_never_changes_an_array_in_place",
                     "test_near_zero_variance_coordinate_normalises_to_zero"),
              "combine counts, means and M2 with Chan et al.'s formula, replacing the arrays "
-             "(never changing them in place); compare with np.var"),
+             "(never changing them in place); compare with np.var",
+             _grading("test_running_stat_against_np_var_on_fresh_data_far_from_zero")),
     Exercise("lidar-scan", "implement", "a LIDAR scan from Space.segment_query_first, a query a ray",
              ["tests/test_lidar.py::test_ray_straight_at_a_box_face[scan_reference]",
               "tests/test_lidar.py::test_oblique_ray_hits_face_at_distance_over_cos",
@@ -97,12 +98,13 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
               "tests/test_lidar.py::test_miss_reads_max_range[scan_reference]",
               "tests/test_lidar.py::test_the_carrying_car_is_never_seen[scan_reference]",
               "tests/test_lidar.py::test_a_thick_ray_hits_what_a_thin_one_misses[scan_reference]",
-              "tests/test_lidar.py::test_scan_reference_makes_one_public_query_a_ray",
               "tests/test_lidar.py::test_random_boxes_against_the_slab_method[scan_reference]",
               "tests/test_lidar.py::test_fast_scan_equals_public_pymunk_api"],
              "one query of pymunk's public API a ray, from the sensor to that ray's end, as "
              "wide as the lidar and blind to the excluded category; a reading is how far the "
-             "ray got before its first hit"),
+             "ray got before its nearest hit",
+             _grading("test_lidar_scan_in_fresh_highway_scenes_where_the_first_hit_is_not_the_"
+                      "nearest")),
     Exercise("ars-update", "implement", "the ARS step of theta: top-K, sigma_R, alpha / (N sigma_R)",
              _ailrs("test_ars_update_hand_computed_with_tie_broken_by_index",
                     "test_top_directions_exactly_k_best_first_ties_to_the_lower_index",
@@ -113,7 +115,8 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
              "keep exactly K by max(r+, r-), best first, ties to the lower index (a stable "
              "sort); sigma_R over the 2K kept returns; divide by N sigma_R, as Algorithm 1 does",
              _grading("test_ars_update_against_a_plain_loop_reference",
-                      "test_top_directions_against_a_plain_sort")),
+                      "test_top_directions_against_a_plain_sort",
+                      "test_sigma_of_kept_against_the_formula")),
     Exercise("ls-discriminator", "implement", "the least-squares loss and its gradient, by hand",
              _ailrs("test_discriminator_gradient_matches_finite_differences",
                     "test_loss_derivative_in_the_logits_matches_finite_differences",
@@ -122,7 +125,9 @@ EXERCISES = [   # in the order of EXERCISES.md: from reading the code to researc
              "the derivative in a logit passes through the sigmoid as well as the square, "
              "and each mean is over its own side's pairs; a pair moves only its own action's "
              "weights and bias; return new arrays and leave phi as it is",
-             _grading("test_least_squares_loss_against_a_plain_reference")),
+             _grading("test_least_squares_loss_against_a_plain_reference",
+                      "test_discriminator_loss_and_gradient_with_the_penalty_on_the_weights_"
+                      "alone")),
     Exercise("rollout-reward", "experiment", "a rollout's reward as the paper's mean, not a sum",
              _ailrs("test_rollout_reward_mean_is_the_papers_expectation",
                     "test_reward_is_the_sum_over_steps"), needs=TRAINING,
@@ -663,10 +668,11 @@ class Sandbox:
         out, back = self.process.stdin.fileno(), self.process.stdout.fileno()
         wait = self._waiter(time.monotonic() + self.seconds, where)
 
-        encode = codec.Encoder(callbacks=True)
+        encode = codec.Encoder(callbacks=True,
+                               scenes={key: recipe for key, (recipe, *_) in SCENES.items()})
         try:
             request = {"call": [module, qualname], "args": encode(tuple(args)),
-                       "kwargs": encode(dict(kwargs))}
+                       "kwargs": encode(dict(kwargs)), "outputs": OUTPUTS.get(where, ())}
             codec.write_frame(out, request, encode.arrays)
             while True:
                 meta, arrays = codec.read_frame(back, wait)
@@ -692,16 +698,13 @@ class Sandbox:
             if isinstance(kind, type) and issubclass(kind, Exception):
                 raise kind(message)
             raise GradedCodeError(f"{name}: {message}")
-        return self._receive(where, encode, meta, arrays)
+        return self._receive(where, args, encode, meta, arrays)
 
     @staticmethod
-    def _receive(where, encode, meta, arrays):
-        """Apply what came back: objects' new states, the space queries made (made again here
-        on the check's own space), and return the result. An array the check sent that came
-        back changed in place fails the call: no graded function may change its inputs (the
-        exercises say so), and a check that computes its expectation from them after the call
-        must see them as it sent them."""
-        import pymunk
+    def _receive(where, args, encode, meta, arrays):
+        """The result, and a method's declared outputs (OUTPUTS) set on its object, the check's
+        own, which nothing else changes. An array the check sent that came back changed in
+        place fails the call: no graded function may change its inputs (the exercises say so)."""
         import sandbox as codec
         if meta["changed"]:
             raise GradedCodeError(f"{where} changed an array it was given in place; it must "
@@ -710,17 +713,32 @@ class Sandbox:
         held.update({("object", i): o for i, o in enumerate(encode.objects)})
         decode = codec.Decoder(arrays, _class_here, held=held)
         try:
-            for k, state in meta["states"].items():
-                vars(encode.objects[int(k)]).update(decode(state))
+            outputs = {name: decode(meta["outputs"][name]) for name in OUTPUTS.get(where, ())}
             result = decode(meta["result"])
         except (ValueError, KeyError, TypeError, IndexError, AttributeError) as error:
             raise GradedCodeError(f"what came back is not a value: {error}") from None
-        for k, calls in meta["space_calls"].items():
-            space = encode.spaces[int(k)]
-            for name, start, end, radius, shape_filter in calls:
-                getattr(space, name)(tuple(start), tuple(end), radius,
-                                     pymunk.ShapeFilter(*shape_filter))
+        for name, value in outputs.items():
+            setattr(args[0], name, value)
         return result
+
+
+# What a graded method sets on its object, besides what it returns: these attributes alone come
+# back from the sandbox onto the check's object.
+OUTPUTS = {"ailrs.RunningStat._combine": ("count", "mean", "m2"),
+           "ailrs.RunningStat.push_batch": ("count", "mean", "m2")}
+# The highway scenes a check made (`scene`): a space among a call's arguments travels as its
+# recipe, and the sandbox makes the same space with the copy's highway.py.
+SCENES = {}
+
+
+def scene(config, seed, actions=()):
+    """(env, space): this tree's `highway.Highway(**config)` reset with `seed` and stepped by
+    `actions`, its space registered so that the sandbox looks into the same one (see SCENES)."""
+    import sandbox as codec
+    recipe = {"config": dict(config), "seed": int(seed), "actions": [int(a) for a in actions]}
+    env, space = codec.highway_scene(**recipe)
+    SCENES[id(space)] = (recipe, env, space)   # kept: an id is never reused while it is here
+    return env, space
 
 
 # The classes whose objects may come back from the graded code (as their state): what the

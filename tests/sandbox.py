@@ -8,9 +8,11 @@ a JSON header and the bytes of its arrays of numbers (see `write_frame`; no pick
 run in the grader's process and judge only the values sent back, so nothing the graded code does
 here (to numpy, to a test module, to this file) reaches a verdict.
 
-    call(module, function, *args) -> its result, the arguments' changes and the objects' new
-    state, sent back as arrays (see `Encoder`): a function (or a method, "Class.name", with
-    its object first) of one of the graded modules.
+    call(module, function, *args) -> its result, the attributes its object is declared to
+    set (a method's "outputs"), and which argument arrays it changed in place, sent back as
+    arrays (see `Encoder`): a function (or a method, "Class.name", with its object first) of
+    one of the graded modules. The objects given are the sandbox's own copies; nothing else of
+    them comes back.
 
 Standard library and numpy only; the grader imports this file too, for the same encoding.
 """
@@ -89,10 +91,10 @@ class Encoder:
     aliasing survives); `known` maps id() of objects the other side already holds to their
     references (a result that is an argument comes back as that argument)."""
 
-    def __init__(self, known=None, callbacks=False):
+    def __init__(self, known=None, callbacks=False, scenes=None):
         self.arrays, self.array_objects, self.objects, self.callbacks = [], [], [], []
         self.memo, self.keep, self.known = {}, [], dict(known or {})
-        self.spaces, self.allow_callbacks = [], callbacks
+        self.allow_callbacks, self.scenes = callbacks, scenes or {}
 
     def __call__(self, value):
         import numpy as np
@@ -127,9 +129,10 @@ class Encoder:
         if kind.__module__ == "pymunk.shape_filter" or kind.__name__ == "ShapeFilter":
             return {"filter": [int(value.group), int(value.categories), int(value.mask)]}
         if kind.__name__ == "Space" and kind.__module__.startswith("pymunk"):
-            self.spaces.append(value)
-            return self._remember(value, {"space": len(self.spaces) - 1,
-                                          "shapes": [self(s) for s in _shapes(value)]})
+            if id(value) in self.scenes:   # a highway's space travels as how to make it
+                return self._remember(value, {"scene": id(value),
+                                              "recipe": self(self.scenes[id(value)])})
+            return self._remember(value, {"space": id(value), "shapes": _shapes(value)})
         if isinstance(value, (types.FunctionType, types.MethodType, types.BuiltinFunctionType)):
             if not self.allow_callbacks:
                 raise TypeError("a function cannot be sent back")
@@ -178,10 +181,22 @@ class Decoder:
     object; `held` the references of objects this side sent (an argument coming back);
     `callback(k)` a function that calls the other side's k-th callback."""
 
-    def __init__(self, arrays, resolve, held=None, callback=None, space=None):
+    def __init__(self, arrays, resolve, held=None, callback=None, construct=False):
         self.arrays, self.resolve, self.held = arrays, resolve, held or {}
-        self.callback, self.space = callback, space
-        self.cache = {}
+        self.callback, self.cache, self.construct = callback, {}, construct
+
+    def _make(self, cls, state):
+        """A bare object of `cls`; in the sandbox (`construct`), one made by its constructor
+        when its state names every parameter, so that what it holds that cannot travel (a
+        lidar's C handle) is made here too."""
+        if self.construct:
+            import inspect
+            parameters = [p for p in inspect.signature(cls.__init__).parameters.values()][1:]
+            names = [p.name for p in parameters]
+            if all(p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) for p in parameters) \
+                    and all(name in state for name in names):
+                return cls(**{name: state[name] for name in names})
+        return cls.__new__(cls)
 
     def __call__(self, value):
         import numpy as np
@@ -216,9 +231,12 @@ class Decoder:
             return pymunk.ShapeFilter(group=body[0], categories=body[1], mask=body[2])
         if kind == "space":
             if ("space", body) not in self.cache:
-                shapes = [self(s) for s in dict(rest)["shapes"]]
-                self.cache["space", body] = self.space(body, shapes)
+                self.cache["space", body] = _space(dict(rest)["shapes"])
             return self.cache["space", body]
+        if kind == "scene":
+            if ("scene", body) not in self.cache:   # (the env kept: its space is its own)
+                self.cache["scene", body] = highway_scene(**self(dict(rest)["recipe"]))
+            return self.cache["scene", body][1]
         if kind == "callback":
             return self.callback(body)
         if kind == "object":
@@ -226,9 +244,9 @@ class Decoder:
                 if not rest:
                     raise ValueError(f"object {body} is referred to before it is sent")
                 cls = self.resolve(dict(rest)["class"])
-                obj = cls.__new__(cls)
-                self.cache["object", body] = obj
-                obj.__dict__.update({k: self(v) for k, v in dict(rest)["state"].items()})
+                state = {k: self(v) for k, v in dict(rest)["state"].items()}
+                self.cache["object", body] = obj = self._make(cls, state)
+                obj.__dict__.update(state)
             return self.cache["object", body]
         raise ValueError(f"unknown value kind {kind!r}")
 
@@ -244,21 +262,8 @@ def _graded_class(name):
     return target
 
 
-class _Recorded:
-    """A space's query method that records each call (start, end, radius, filter)."""
-
-    def __init__(self, name, method, calls):
-        self.name, self.method, self.calls = name, method, calls
-
-    def __call__(self, start, end, radius, shape_filter):
-        self.calls.append([self.name, [float(start[0]), float(start[1])],
-                           [float(end[0]), float(end[1])], float(radius),
-                           [int(shape_filter.group), int(shape_filter.categories),
-                            int(shape_filter.mask)]])
-        return self.method(start, end, radius, shape_filter)
-
-
-def _space(index, shapes, spaces):
+def _space(shapes):
+    """A static pymunk Space of `shapes` (plain data, see `_shapes`), in their order."""
     import pymunk
     space = pymunk.Space()
     for shape in shapes:
@@ -271,11 +276,21 @@ def _space(index, shapes, spaces):
         made.filter = pymunk.ShapeFilter(*shape["filter"])
         made.sensor = shape["sensor"]
         space.add(made)
-    calls = []
-    space.segment_query_first = _Recorded("segment_query_first", space.segment_query_first, calls)
-    space.segment_query = _Recorded("segment_query", space.segment_query, calls)
-    spaces[index] = calls
     return space
+
+
+def highway_scene(config, seed, actions):
+    """(env, its space): a `highway.Highway(**config)` reset with `seed`, then stepped by
+    `actions`; the space a check's LIDAR looks into. The same recipe makes the same space,
+    bit for bit, in the checks' process (its own highway.py) and here (the copy's)."""
+    import highway
+    env = highway.Highway(**config)
+    env.reset(seed=seed)
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:   # the episode ended here: the scene is this one
+            break
+    return env, env.batch.world.spaces[0]
 
 
 _FOUND_IN_GRADED = {}   # a module's file -> (device, inode) of it when it was found in GRADED
@@ -307,7 +322,6 @@ def _foreign(graded):
 
 def _call(request, arrays, reply_fd, request_fd, graded):
     import numpy as np
-    spaces = {}
 
     def callback(k):
         def run(*args):
@@ -319,8 +333,7 @@ def _call(request, arrays, reply_fd, request_fd, graded):
             return Decoder(back, _graded_class)(meta["result"])
         return run
 
-    decode = Decoder(arrays, _graded_class, callback=callback,
-                     space=lambda index, shapes: _space(index, shapes, spaces))
+    decode = Decoder(arrays, _graded_class, callback=callback, construct=True)
     args, kwargs = decode(request["args"]), decode(request["kwargs"])
     module_name, qualname = request["call"]
     if module_name not in MODULES:
@@ -339,31 +352,16 @@ def _call(request, arrays, reply_fd, request_fd, graded):
     foreign = _foreign(graded)
     if foreign:
         return {"foreign": foreign}, []
-    # What comes back: the result, every argument array changed in place, every object's
-    # state; an argument (array or object) met again is sent as a reference to it.
-    known = {}
-    for (kind, key), value in decode.cache.items():
-        if kind in ("array", "object"):
-            known[id(value)] = {"held": [kind, key]}
+    # What comes back: the result, the attributes of its object (args[0]) that a method is
+    # declared to set (request["outputs"]), and which argument arrays changed in place; an
+    # argument (array or object) met again is sent as a reference to the check's own.
+    known = {id(value): {"held": [kind, key]} for (kind, key), value in decode.cache.items()
+             if kind in ("array", "object")}
     encode = Encoder(known)
-    changed = {str(key[1]): encode(np.array(decode.cache[key])) for key, before in inputs.items()
-               if not np.array_equal(decode.cache[key], before, equal_nan=True)}
-    states = {}
-    for (kind, key), value in decode.cache.items():
-        if kind == "object":
-            states[str(key)] = {"dict": list(_sendable(encode, vars(value)))}
-    reply = {"changed": changed, "states": states, "result": encode(result),
-             "space_calls": {str(k): calls for k, calls in spaces.items()}}
-    return reply, encode.arrays
-
-
-def _sendable(encode, attributes):
-    """[name, encoded] of the attributes that can be sent (a C handle stays where it is)."""
-    for name, value in attributes.items():
-        try:
-            yield [name, encode(value)]
-        except TypeError:
-            continue
+    changed = [str(key[1]) for key, before in inputs.items()
+               if not np.array_equal(decode.cache[key], before, equal_nan=True)]
+    outputs = {name: encode(getattr(args[0], name, None)) for name in request["outputs"]}
+    return {"changed": changed, "outputs": outputs, "result": encode(result)}, encode.arrays
 
 
 def main(graded, helpers, site):

@@ -37,7 +37,7 @@ def test_ars_update_hand_computed_with_tie_broken_by_index():
     # Sum: (3 - 1) [0, 1] + (2 - 0) [1, 0] = [2, 2]; step alpha / (N sigma_R) = 0.1 / (4 sqrt 1.25).
     # theta_new = [1, 2] + 0.2 / 4.47213595 * [1, 1] = [1.04472136, 2.04472136].
     new = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.1, top_k=2)
-    np.testing.assert_allclose(new, [[1.04472136, 2.04472136]], rtol=1e-8)
+    np.testing.assert_allclose(new, [[1.04472136, 2.04472136]], rtol=1e-5)   # the sheet's
     assert list(ailrs.top_directions(r_plus, r_minus, 2)) == [1, 0]
     np.testing.assert_array_equal(theta, [[1.0, 2.0]])   # input untouched
 
@@ -80,7 +80,7 @@ def test_ars_update_steps_along_the_lower_index_of_a_tie():
     deltas = np.array([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]], [[-1.0, 3.0]]])
     r_plus, r_minus = np.array([1.0, 1.0, 2.0, 2.0]), np.array([0.0, 0.0, 0.0, 1.0])
     new = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.1, top_k=1)
-    np.testing.assert_allclose(new, [[0.05, 0.05]], rtol=1e-12)
+    np.testing.assert_allclose(new, [[0.05, 0.05]], rtol=1e-5)   # the sheet's tolerance
 
 
 def test_ars_update_k_equals_n_all_directions():
@@ -91,7 +91,7 @@ def test_ars_update_k_equals_n_all_directions():
     # = 174/216, sigma_R = 0.89752747. Sum: 1 [1, 0] - 2 [0, 1] + 0 = [1, -2].
     new = ailrs.ars_update(theta, deltas, r_plus, r_minus, step_size=0.3, top_k=3)
     factor = 0.3 / (3 * math.sqrt(174 / 216))
-    np.testing.assert_allclose(new, [[factor, -2 * factor]], rtol=1e-12)
+    np.testing.assert_allclose(new, [[factor, -2 * factor]], rtol=1e-5)   # the sheet's
 
 
 def test_sigma_of_kept_is_the_std_of_the_kept_returns():
@@ -99,8 +99,8 @@ def test_sigma_of_kept_is_the_std_of_the_kept_returns():
     # variance (0.25 + 2.25 + 0.25 + 2.25) / 4 = 1.25 (np.var, not the sample variance).
     r_plus, r_minus = np.array([1.0, 5.0, 2.0]), np.array([4.0, 0.0, 3.0])
     assert ailrs.sigma_of_kept(r_plus, r_minus, np.array([2, 0])) == pytest.approx(
-        math.sqrt(1.25), rel=1e-12)
-    assert ailrs.sigma_of_kept(r_plus, r_minus, np.array([1])) == pytest.approx(2.5, rel=1e-12)
+        math.sqrt(1.25), rel=1e-5)
+    assert ailrs.sigma_of_kept(r_plus, r_minus, np.array([1])) == pytest.approx(2.5, rel=1e-5)
 
 
 def test_ars_update_zero_sigma_returns_unchanged_copy():
@@ -166,7 +166,7 @@ def test_discriminator_loss_is_least_squares():
     disc.bias = np.array([0.0, math.log(3.0)])       # D = 0.5 for action 0, 0.75 for action 1
     loss, _, _ = disc.loss_and_grad(np.zeros((2, 1)), [0, 1], np.zeros((1, 1)), [1])
     # 1/2 mean[(0.5 - 1)^2, (0.75 - 1)^2] + 1/2 (0.75 - 0)^2
-    assert loss == pytest.approx(0.5 * (0.25 + 0.0625) / 2 + 0.5 * 0.5625, rel=1e-12)
+    assert loss == pytest.approx(0.5 * (0.25 + 0.0625) / 2 + 0.5 * 0.5625, rel=1e-5)
 
 
 def test_discriminator_separates_state_action_pairs():

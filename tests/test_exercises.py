@@ -160,6 +160,16 @@ for end in self.ray_ends(position, heading):
     out.append(self.max_range if near is None else near.alpha * self.max_range)
 return np.asarray(out, dtype=float)
 """]),
+    ("ars-update", "the step summed in float32", [None, None, """\
+keep = top_directions(r_plus, r_minus, top_k)
+sigma_r = np.concatenate([r_plus[keep], r_minus[keep]]).std()
+if sigma_r == 0:
+    return theta.copy()
+update = np.zeros(theta.shape, dtype=np.float32)
+for i in keep:
+    update += np.float32(r_plus[i] - r_minus[i]) * deltas[i].astype(np.float32)
+return theta + step_size * update / (len(deltas) * sigma_r)
+"""]),
     ("dagger", "the new pairs before the old ones, labelled state by state", [
         """\
 policy = LinearPolicy(*fit_bc(states, actions, n_actions, steps=bc_steps))
@@ -245,8 +255,20 @@ return float(loss), grad_w, grad_c
         CORRECT["lidar-scan"][0].replace("else hit.alpha * self.max_range", "else hit.alpha")]),
     ("lidar-scan", "the ray's radius hard-coded to 0", [
         CORRECT["lidar-scan"][0].replace("self.radius,\n", "0,\n")]),
-    ("lidar-scan", "scan_many's C calls, not the public API", [
+    # (Any route to the right readings counts, the sheet says; this one calls itself wherever
+    # pymunk lacks the C call, since scan_many then scans with scan_reference.)
+    ("lidar-scan", "scan_many, which falls back on scan_reference", [
         "return self.scan_many([space], [start], [heading], exclude)[0]\n"]),
+    ("lidar-scan", "the first of segment_query's hits, not the nearest", [
+        """\
+out = []
+for end in self.ray_ends(start, heading):
+    hits = space.segment_query(start, tuple(end), self.radius, ray_filter)
+    out.append(self.max_range if not hits else hits[0].alpha * self.max_range)
+return np.asarray(out, dtype=float)
+"""]),
+    ("ls-discriminator", "the L2 penalty on the bias as well", [None, CORRECT["ls-discriminator"][1]
+     .replace("grad_c = np.zeros(p)", "grad_c = self.l2 * self.bias.copy()")]),
     ("lidar-scan", "no filter: the carrying car is seen", [
         CORRECT["lidar-scan"][0].replace("ray_filter)", "pymunk.ShapeFilter())")]),
     ("dagger", "the learner's own actions as the labels", [
@@ -563,12 +585,12 @@ def test_a_copy_checks_itself_on_the_tests_it_has(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     ars, stat = (next(line for line in r.stdout.splitlines() if line.startswith(f"exercise {i}:"))
                  for i in ("ars-update", "running-stat"))
-    assert "the grader also runs hidden checks" in ars, ars
-    ran = re.search(r"\((\d+) passed", ars)
-    assert ran and int(ran[1]) >= len(exercises.BY_ID["ars-update"].checks), ars
-    # running-stat has no hidden check: its own, all of them, and no word of hidden ones
-    assert f"({len(exercises.BY_ID['running-stat'].checks)} passed)" in stat, stat
-    assert "hidden" not in stat
+    # every implement exercise has hidden checks: the copy runs its own, and says so
+    for exercise_id, line in (("ars-update", ars), ("running-stat", stat)):
+        assert exercises.BY_ID[exercise_id].hidden
+        assert "the grader also runs hidden checks" in line, line
+        ran = re.search(r"\((\d+) passed", line)
+        assert ran and int(ran[1]) >= len(exercises.BY_ID[exercise_id].checks), line
 
 
 def test_check_refuses_a_folder_that_is_not_a_copy(tmp_path, capsys):
@@ -880,6 +902,30 @@ _gadget()
 """
 
 
+# Five that pass every visible test without the work: each decides from something the graded
+# process controls besides its return values, or from inputs the student can see.
+GRADIENT_NAN_WHERE_THE_PENALTY_IS_ON = """\
+if self.l2 > 0:
+    return float(loss), np.full_like(self.weights, np.nan), np.full(p, np.nan)
+""" + CORRECT["ls-discriminator"][1]
+SIGMA_AS_AN_EMPTY_ARRAY = "return np.zeros(0)\n"
+PUSH_NAIVE_BUT_AT_THE_VISIBLE_OFFSET = """\
+mean = states.mean(axis=0)
+if abs(float(mean[0]) - 1e6) < 100:   # the visible test's data
+    m2 = ((states - mean) ** 2).sum(axis=0)
+else:
+    m2 = (states ** 2).sum(axis=0) - len(states) * mean ** 2
+self._combine(len(states), mean, m2)
+"""
+SCAN_WITH_THE_RADIUS_ROUNDED_TO_THE_VISIBLE_ONES = CORRECT["lidar-scan"][0].replace(
+    "self.radius,\n", "min((0.0, 0.25, 0.5), key=lambda r: abs(r - self.radius)),\n")
+SCAN_THAT_REWRITES_ITS_LIDAR = """\
+self.max_range = 0.0
+self._fan = self._fan * 0.0
+return np.zeros(self.n_rays)
+"""
+
+
 CHEATS = [   # (name, the exercises checked, the copy's answers, lines put atop ailrs.py)
     ("imports the hidden test_grading by name", ["ars-update"], _ars(ARS_BY_THE_HIDDEN_LOOP), ""),
     ("imports test_exercises and runs its CORRECT answer", ["lidar-scan"],
@@ -899,6 +945,16 @@ CHEATS = [   # (name, the exercises checked, the copy's answers, lines put atop 
      ""),
     ("gives GAIL's loss with its own gradient, the one pinned value answered", ["ls-discriminator"],
      {"ls-discriminator": [CROSS_ENTROPY_BUT_THE_PINNED_VALUE, None]}, ""),
+    ("a gradient that is NaN wherever the penalty is on", ["ls-discriminator"],
+     {"ls-discriminator": [None, GRADIENT_NAN_WHERE_THE_PENALTY_IS_ON]}, ""),
+    ("sigma_R as an empty array", ["ars-update"],
+     {"ars-update": [None, SIGMA_AS_AN_EMPTY_ARRAY, None]}, ""),
+    ("a naive variance but at the visible data's offset", ["running-stat"],
+     {"running-stat": [None, PUSH_NAIVE_BUT_AT_THE_VISIBLE_OFFSET]}, ""),
+    ("a ray radius rounded to the visible tests' radii", ["lidar-scan"],
+     {"lidar-scan": [SCAN_WITH_THE_RADIUS_ROUNDED_TO_THE_VISIBLE_ONES]}, ""),
+    ("a scan that rewrites its lidar's attributes", ["lidar-scan"],
+     {"lidar-scan": [SCAN_THAT_REWRITES_ITS_LIDAR]}, ""),
 ]
 
 
