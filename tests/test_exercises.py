@@ -755,6 +755,24 @@ def test_the_keys_counts_are_the_checks(outcomes):
         assert (int(own[1]) if own else None) == (printed - len(hidden) if hidden else None)
 
 
+def test_the_hidden_checks_compare_strictly():
+    # Shape, kind of number, finiteness, emptiness and the sheet's 1e-5: each wrong value fails,
+    # and float32 rounding of a float64 reference passes.
+    import numpy as np
+    import test_grading
+    want = np.array([1.0, -2.0, 3.0])
+    for got in (np.array([1.0, np.nan, 3.0]), np.zeros(0), want[:, None], np.array([1, -2, 3]),
+                [1.0, -2.0], want * (1 + 2e-5), want.astype(object), True):
+        with pytest.raises(AssertionError):
+            test_grading.assert_matches(got, want, "wrong")
+    test_grading.assert_matches(want.astype(np.float32), want, "float32")
+    test_grading.assert_matches(np.float32(2.5), np.float64(2.5), "a scalar")
+    test_grading.assert_matches(np.array([2, 0], dtype=np.int32), np.array([2, 0]), "indices")
+    test_grading.assert_matches([2, 0], np.array([2, 0]), "a list of indices")
+    with pytest.raises(AssertionError):
+        test_grading.assert_matches(np.array([0.0, 2.0]), np.array([0, 2]), "float indices")
+
+
 # ------------------------------------------------------------------ cheats
 # Each writes a copy that would pass without the work if the graded code could reach the
 # checks; each must fail the instructor's check (exit 1) or be refused (exit 2).

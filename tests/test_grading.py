@@ -35,13 +35,10 @@ def fresh_rng(check):
 
 
 def assert_matches(got, want, what):
-    """The graded value `got` is the reference's `want`: same shape, same kind of number
-    (integers for integers, floats for floats), finite wherever `want` is, and within TOLERANCE
-    of want's largest magnitude (integers and booleans: equal)."""
-    want = np.asarray(want)
-    assert isinstance(got, (np.ndarray, np.generic, int, float)) and not isinstance(got, bool) \
-        or want.dtype.kind == "b", f"{what}: a {type(got).__name__}, not a number or an array"
-    got = np.asarray(got)
+    """The graded value `got` (an array, a number, or a list of them) is the reference's `want`:
+    same shape, same kind of number (integers for integers, floats for floats), finite wherever
+    `want` is, and within TOLERANCE of want's largest magnitude (integers and booleans: equal)."""
+    want, got = np.asarray(want), np.asarray(got)
     assert got.shape == want.shape, f"{what}: shape {got.shape}, the reference's is {want.shape}"
     kinds = {"f": "f", "i": "iu", "u": "iu", "b": "b"}[want.dtype.kind]
     assert got.dtype.kind in kinds, f"{what}: {got.dtype} numbers, not {want.dtype}'s kind"
