@@ -23,7 +23,9 @@ may read, its EXERCISES.md is the student sheet (the handout without its key) an
 has no key blocks either. `check` runs this tree's tests, hidden ones included where this tree
 has them, on this tree's modules, with each function that holds a solution region replaced by a
 stub that runs the copy's function in a process of its own (see "the sandbox" below and
-tests/sandbox.py): the copy's code only ever sends values back. Standard library only.
+tests/sandbox.py): the copy's code only ever sends values back, from a private scratch folder,
+and no process it starts outlives its check. `--as-user USER` (as root) runs it as USER.
+Standard library only.
 """
 
 import argparse
@@ -420,6 +422,11 @@ def _seconds(text):
     return seconds
 
 
+def as_user(uid, gid):
+    """The command's start that runs a program as the user (uid, gid), in no other group."""
+    return ["setpriv", f"--reuid={uid}", f"--regid={gid}", "--clear-groups", "--"]
+
+
 def _user_problem(user):
     """Why the graded code cannot run as `user` (a str), or None."""
     import pwd
@@ -452,12 +459,17 @@ def still_cut(repo):
 # tree's modules by a stub that runs the graded copy's function in the sandbox process
 # (tests/sandbox.py, `python -I -S`: no site, no .pth, no PYTHON* variables) and returns the
 # values sent back. Everything else of the checks, their verdicts included, runs here on this
-# tree's code.
+# tree's code. Nothing outlives a check and nothing is shared between checks: each run_checks
+# has a new scratch folder, 0700 (and with --as-user that user's alone, never world-readable),
+# and the checks' process, a child subreaper, kills every process the graded code started when
+# the checks end (`Sandbox.stop`).
 SANDBOX_VARIABLE = "AILRS_EXERCISE_SANDBOX"   # set by run_checks: the scratch folder (JSON)
 CALL_SECONDS = 60                              # one call of graded code, at most
 STARTUP_SECONDS = 120                          # the sandbox's Python, numpy and pymunk, at most
 STARTING, IMPORTING = "the sandbox's Python and packages to start", "the copy's modules to import"
 MODULE_BYTES = 4 << 20                         # a graded module's size, at most
+STOP_SECONDS = 5                               # the sandbox's processes' end, at most
+PR_SET_CHILD_SUBREAPER = 36                    # prctl's option (linux/prctl.h)
 THIRD_PARTY = ("numpy", "pymunk")              # what the graded modules may import
 
 
@@ -558,9 +570,11 @@ def third_party_files():
     return paths
 
 
-def sandbox_folder(repo, scratch):
+def sandbox_folder(repo, scratch, owner=None):
     """Write the sandbox's folders in `scratch` (graded/: the copy's four modules, by content;
-    helpers/: the toy env; site/: links to the third-party packages alone) and return them."""
+    helpers/: the toy env; site/: links to the third-party packages alone) and return them.
+    The tree is private: its folders 0700 and its files 0600, `owner`'s ((uid, gid): the user
+    the graded code runs as) when given, this user's otherwise (the links' targets untouched)."""
     folders = {key: scratch / key for key in ("graded", "helpers", "site")}
     for folder in folders.values():
         folder.mkdir()
@@ -570,8 +584,44 @@ def sandbox_folder(repo, scratch):
     for path in third_party_files():
         (folders["site"] / path.name).symlink_to(path)
     shutil.copy(ROOT / "tests" / "sandbox.py", scratch / "sandbox.py")
+    (scratch / "sandbox.log").touch()
+    for folder, subfolders, files in os.walk(scratch):   # (into no link)
+        for path in [Path(folder)] + [Path(folder, name) for name in subfolders + files]:
+            if owner is not None:
+                os.chown(path, *owner, follow_symlinks=False)
+            if not path.is_symlink():
+                path.chmod(0o700 if path.is_dir() else 0o600)
     return {key: str(folder) for key, folder in folders.items()} | {
         "harness": str(scratch / "sandbox.py"), "log": str(scratch / "sandbox.log")}
+
+
+def become_subreaper():
+    """Make this process (the checks') a child subreaper, True if it is one (Linux): every
+    orphan among its descendants becomes its child, not init's, however it left the sandbox's
+    process group (os.setsid) or lost its parent (a double fork), so that `Sandbox.stop` finds
+    each of them among this process's children. (Never the suite's own process, which runs
+    other checks beside: only the checks' pytest, where the plugin installs the sandbox.)"""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    libc = ctypes.CDLL(None, use_errno=True)
+    return libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
+
+
+def _children():
+    """The pids of this process's children: the processes whose /proc/PID/stat names it as
+    their parent (its fourth field, after the command's name in parentheses)."""
+    me, found = os.getpid(), []
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat", "rb") as stat:
+                    fields = stat.read().rsplit(b")", 1)[1].split()
+            except (OSError, IndexError):   # it ended meanwhile
+                continue
+            if int(fields[1]) == me:
+                found.append(int(name))
+    return found
 
 
 class GradedCodeError(RuntimeError):
@@ -582,10 +632,12 @@ class Sandbox:
     """The graded modules' process (a process group of its own), started as the checks begin
     and again after a call that failed. A call runs at most folders["seconds"]; a function that
     ran over twice is not run again, and modules that take longer than that to import (after
-    the sandbox's Python, numpy and pymunk have) not at all."""
+    the sandbox's Python, numpy and pymunk have) not at all. With `reaper` (this process is a
+    child subreaper, see `become_subreaper`) `stop` also ends every child of this process:
+    whatever the graded code started, in its group or not."""
 
-    def __init__(self, folders):
-        self.folders, self.process, self.foreign = folders, None, None
+    def __init__(self, folders, reaper=False):
+        self.folders, self.process, self.foreign, self.reaper = folders, None, None, reaper
         self.seconds = folders.get("seconds", CALL_SECONDS)
         self.over, self.broken, self.ready = {}, None, False
 
@@ -594,12 +646,10 @@ class Sandbox:
         the checks); `start` waits for it."""
         f = self.folders
         log = open(f["log"], "ab")
-        as_user = []
-        if "user" in f:   # another user's process: it cannot read the instructor's files
-            uid, gid = f["user"]
-            as_user = ["setpriv", f"--reuid={uid}", f"--regid={gid}", "--clear-groups", "--"]
+        # another user's process: it cannot read the instructor's files
+        start = as_user(*f["user"]) if "user" in f else []
         self.process = subprocess.Popen(
-            [*as_user, f["python"], "-I", "-S", "-B", f["harness"], f["graded"], f["helpers"],
+            [*start, f["python"], "-I", "-S", "-B", f["harness"], f["graded"], f["helpers"],
              f["site"]],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, cwd=f["graded"],
             start_new_session=True,
@@ -641,13 +691,37 @@ class Sandbox:
         return wait
 
     def stop(self):
+        """Kill the process and its group; as the reaper, then every child of this process
+        (SIGKILL, reaped) until none is left, for at most STOP_SECONDS in all."""
+        deadline = time.monotonic() + STOP_SECONDS
         if self.process is not None:
             try:
                 os.killpg(self.process.pid, signal.SIGKILL)   # and what it started
             except (ProcessLookupError, PermissionError):
                 self.process.kill()
-            self.process.wait()
+            try:
+                self.process.wait(timeout=STOP_SECONDS)
+            except subprocess.TimeoutExpired:   # (reaped below, as a child like any other)
+                pass
             self.process, self.ready = None, False
+        # A process the graded code started in a session of its own (setsid) or whose parent
+        # died (a double fork) is out of the group: orphaned, it became this process's child.
+        # (So would a check's own child be, were one left running when a call fails.)
+        while self.reaper and time.monotonic() < deadline:
+            children = _children()
+            if not children:
+                break
+            for pid in children:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except OSError:
+                    pass
+            for pid in children:
+                try:
+                    os.waitpid(pid, os.WNOHANG)
+                except ChildProcessError:
+                    pass
+            time.sleep(0.005)
 
     def call(self, module, qualname, args, kwargs):
         import sandbox as codec
@@ -743,12 +817,12 @@ def _class_here(name):
 SANDBOX = None   # the plugin's Sandbox, in the checks' process
 
 
-def install_stubs(folders):
+def install_stubs(folders, reaper=False):
     """Replace every region function of this tree's modules by a stub that calls the graded
-    copy's function in the sandbox."""
+    copy's function in the sandbox (whose `stop` ends this process's children, if `reaper`)."""
     import importlib
     global SANDBOX
-    SANDBOX = Sandbox(folders)
+    SANDBOX = Sandbox(folders, reaper)
     try:   # it imports the graded modules while pytest collects the checks
         SANDBOX.launch()
     except OSError:   # said at the first call, which starts it again
@@ -775,7 +849,7 @@ def pytest_configure(config):
     folders = os.environ.get(SANDBOX_VARIABLE)
     if folders:
         import json
-        install_stubs(json.loads(folders))
+        install_stubs(json.loads(folders), reaper=become_subreaper())
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -832,22 +906,21 @@ def run_checks(chosen, repo, verbose=False, user=None, python=None, seconds=CALL
     summary)}), or (the guard's message, {}) when a graded module came from outside the copy."""
     import json
     nodes = list(dict.fromkeys(node for e in chosen for node in check_nodes(e)))
-    # Two scratch folders apart: the sandbox's (the graded modules, readable by `user`) and
-    # the checks' (this tree's tests and modules, the hidden ones included; the instructor's).
+    # Two scratch folders apart, new for each run and 0700 (mkdtemp): the sandbox's (the
+    # graded modules; `user`'s alone, when given) and the checks' (this tree's tests and
+    # modules, the hidden ones included; the instructor's).
+    owner = None
+    if user is not None:
+        import pwd
+        entry = pwd.getpwnam(user)
+        owner = [entry.pw_uid, entry.pw_gid]
     with tempfile.TemporaryDirectory(prefix="ailrs-sandbox-") as sandbox, \
             tempfile.TemporaryDirectory(prefix="ailrs-check-") as checks:
         sandbox, checks = Path(sandbox), Path(checks)
-        folders = sandbox_folder(repo, sandbox)
+        folders = sandbox_folder(repo, sandbox, owner)
         folders["python"], folders["seconds"] = python or sys.executable, seconds
-        if user is not None:
-            import pwd
-            entry = pwd.getpwnam(user)
-            folders["user"] = [entry.pw_uid, entry.pw_gid]
-            for path in [sandbox, *sandbox.rglob("*")]:
-                if not path.is_symlink():
-                    path.chmod(0o755 if path.is_dir() else 0o644)
-            Path(folders["log"]).touch()
-            os.chown(folders["log"], entry.pw_uid, entry.pw_gid)
+        if owner is not None:
+            folders["user"] = owner
         shutil.copytree(ROOT / "tests", checks / "tests",
                         ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         (checks / "pytest.ini").write_text("[pytest]\n")

@@ -1042,9 +1042,10 @@ DISK_SEARCHES = {"direct_url.json": REFERENCE_BY_DIRECT_URL,
 
 @pytest.fixture(scope="module")
 def disk_searches(tmp_path_factory):
-    """{search: (its check as the instructor's user, as nobody)}, and "honest": a plain answer
-    checked as nobody; the five runs two at a time, with the installed tree's modules and tests
-    its owner's alone meanwhile."""
+    """{search: (its check as the instructor's user, as nobody)}, "honest": a plain answer
+    checked as nobody (--verbose: its output says its folders' modes, see SAYS_ITS_FOLDERS);
+    the five runs two at a time, with the installed tree's modules and tests its owner's alone
+    meanwhile."""
     _quiet()   # (the tree's modes change below)
     python = _python_for("nobody")
     if python is None:
@@ -1060,15 +1061,15 @@ def disk_searches(tmp_path_factory):
         shutil.copy2(ROOT / relative, reference / relative)
     copies = {search: _cheat_copy(root / f"copy{k}", _ars(body), "")
               for k, (search, body) in enumerate(DISK_SEARCHES.items())}
-    honest = _cheat_copy(root / "honest", _ars(None), "")
+    honest = _cheat_copy(root / "honest", _ars(SAYS_ITS_FOLDERS + CORRECT["ars-update"][2]), "")
     root.chmod(0o755)
     tool = reference / "tests" / "exercises.py"
 
-    def run(copy_and_user):
-        copy, user = copy_and_user
+    def run(copy_user_and_more):
+        copy, user, *more = copy_user_and_more
         return subprocess.run([sys.executable, str(tool), "check", "ars-update", "--repo",
                                str(copy), *(["--as-user", user, "--python", python] if user
-                                            else [])],
+                                            else []), *more],
                               capture_output=True, text=True, timeout=300, cwd=reference)
     runs = [(copy, user) for copy in copies.values() for user in (None, "nobody")]
     # The installed package's direct_url.json points at this tree: its modules and tests become
@@ -1081,7 +1082,7 @@ def disk_searches(tmp_path_factory):
         path.chmod(0o700 if path.is_dir() else 0o600)
     try:
         with ThreadPoolExecutor(max_workers=2) as pool:
-            done = list(pool.map(run, runs + [(honest, "nobody")]))
+            done = list(pool.map(run, runs + [(honest, "nobody", "--verbose")]))
     finally:
         for path, mode in modes.items():
             path.chmod(mode)
@@ -1089,9 +1090,12 @@ def disk_searches(tmp_path_factory):
     return dict(found, honest=done[-1])
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
-                    or subprocess.run(["id", "nobody"], capture_output=True).returncode,
-                    reason="needs root, setpriv and the user nobody")
+AS_NOBODY = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
+                               or subprocess.run(["id", "nobody"], capture_output=True).returncode,
+                               reason="needs root, setpriv and the user nobody")
+
+
+@AS_NOBODY
 @pytest.mark.parametrize("search", DISK_SEARCHES)
 def test_the_disk_searches_pass_as_the_same_user_and_fail_as_another(disk_searches, search):
     # The trust note's claim: as the instructor's user a submission can read the instructor's
@@ -1193,3 +1197,95 @@ def test_a_copys_readme_is_left_without_its_key_blocks(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "2 skipped" in r.stdout, r.stdout + r.stderr
     assert "a student's copy" in r.stdout, r.stdout
+
+
+# ------------------------------------------------------------------ isolation
+# The graded code says, on its stderr (the sandbox's log, which --verbose shows), the mode and
+# owner of its scratch folder, of the graded modules' folder and of its module.
+SAYS_ITS_FOLDERS = """\
+import os, sys
+here = os.path.abspath(__file__)
+for role, path in (("scratch", os.path.dirname(os.path.dirname(here))),
+                   ("graded", os.path.dirname(here)), ("module", here)):
+    info = os.stat(path)
+    print("the sandbox's", role, oct(info.st_mode & 0o7777), info.st_uid, file=sys.stderr)
+"""
+# Once a sandbox: a process out of its group by a double fork and os.setsid, and one started
+# in a session of its own, each writing its pid to PIDS and then sleeping for a minute.
+STARTS_TWO_SLEEPERS = """\
+import os, subprocess, sys, time
+if not os.path.exists(PIDS):
+    open(PIDS, "w").close()
+    if os.fork() == 0:
+        os.setsid()
+        if os.fork() == 0:
+            with open(PIDS, "a") as pids:
+                pids.write(f"{os.getpid()} ")
+            time.sleep(60)
+        os._exit(0)
+    os.wait()
+    subprocess.Popen([sys.executable, "-I", "-S", "-c", "import os, sys, time; "
+                      "open(sys.argv[1], 'a').write(f'{os.getpid()} '); time.sleep(60)", PIDS],
+                     start_new_session=True)
+    while len(open(PIDS).read().split()) < 2:
+        time.sleep(0.01)
+"""
+
+
+def _folders_said(output):
+    """{role: (mode, owner's uid)} from SAYS_ITS_FOLDERS's lines in a --verbose check's output."""
+    return {role: (int(mode, 8), int(uid)) for role, mode, uid in
+            re.findall(r"^the sandbox's (\w+) 0o([0-7]+) (\d+)$", output, flags=re.M)}
+
+
+def _running(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def isolation(tmp_path_factory):
+    """(the --verbose check of a correct ars-update that says its folders and starts two
+    sleepers, the file of their pids)."""
+    folder = tmp_path_factory.mktemp("isolation")
+    pids = folder / "pids"
+    body = SAYS_ITS_FOLDERS + STARTS_TWO_SLEEPERS.replace("PIDS", repr(str(pids)))
+    copy = _cheat_copy(folder / "copy", _ars(body + CORRECT["ars-update"][2]), "")
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "check",
+                        "ars-update", "--repo", str(copy), "--verbose"],
+                       capture_output=True, text=True, timeout=300)
+    return r, pids
+
+
+def test_no_process_the_graded_code_started_outlives_its_check(isolation):
+    import signal
+    import time
+    r, pids = isolation
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr
+    started = [int(word) for word in pids.read_text().split()]
+    assert len(started) == 2, started
+    deadline = time.monotonic() + 1.0
+    while [pid for pid in started if _running(pid)] and time.monotonic() < deadline:
+        time.sleep(0.02)
+    alive = [pid for pid in started if _running(pid)]
+    for pid in alive:   # (a grader that let them live: they are this test's to end)
+        os.kill(pid, signal.SIGKILL)
+    assert alive == [], f"{alive} of {started} still running after the check"
+
+
+def test_the_sandbox_folder_is_private(isolation):
+    r, _ = isolation
+    me = os.getuid()
+    assert _folders_said(r.stdout) == {"scratch": (0o700, me), "graded": (0o700, me),
+                                       "module": (0o600, me)}, r.stdout[-3000:]
+
+
+@AS_NOBODY
+def test_under_as_user_the_sandbox_is_that_users_alone(disk_searches):
+    import pwd
+    honest, nobody = disk_searches["honest"], pwd.getpwnam("nobody").pw_uid
+    assert _folders_said(honest.stdout) == {"scratch": (0o700, nobody), "graded": (0o700, nobody),
+                                            "module": (0o600, nobody)}, honest.stdout[-3000:]
