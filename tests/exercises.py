@@ -24,8 +24,9 @@ has no key blocks either. `check` runs this tree's tests, hidden ones included w
 has them, on this tree's modules, with each function that holds a solution region replaced by a
 stub that runs the copy's function in a process of its own (see "the sandbox" below and
 tests/sandbox.py): the copy's code only ever sends values back, from a private scratch folder,
-and no process it starts outlives its check. `--as-user USER` (as root) runs it as USER.
-Standard library only.
+and no process it starts outlives its check. `--as-user USER` (as root) runs it as USER, and
+refuses in one line, before any check, when USER cannot read what the sandbox needs or can read
+the hidden tests or the reference's modules. Standard library only.
 """
 
 import argparse
@@ -427,17 +428,60 @@ def as_user(uid, gid):
     return ["setpriv", f"--reuid={uid}", f"--regid={gid}", "--clear-groups", "--"]
 
 
-def _user_problem(user):
-    """Why the graded code cannot run as `user` (a str), or None."""
+# Run as the user of --as-user by its --python (-I -S): the first needed path (a folder walked
+# through) it cannot read, and the first forbidden one it can, as JSON; the paths on stdin.
+PROBE = """
+import json, os, sys
+def unreadable(path):
+    if not os.access(path, os.R_OK | (os.X_OK if os.path.isdir(path) else 0)):
+        return path
+    for folder, folders, files in os.walk(path):
+        for name in folders + files:
+            entry = os.path.join(folder, name)
+            if not os.access(entry, os.R_OK | (os.X_OK if name in folders else 0)):
+                return entry
+    return None
+paths = json.load(sys.stdin)
+print(json.dumps([next(filter(None, map(unreadable, paths["needed"])), None),
+                  next((p for p in paths["forbidden"] if os.access(p, os.R_OK)), None)]))
+"""
+
+
+def _user_problem(user, python, root=ROOT):
+    """Why the graded code cannot run as `user` with `python` (a str), or None: no such user,
+    not root, no setpriv; or, asked of `user` itself (PROBE), it may read the hidden tests or
+    the reference's modules of the tree at `root`, or it cannot run `python` or read a
+    third-party file the sandbox links to."""
+    import json
     import pwd
     try:
-        pwd.getpwnam(user)
+        entry = pwd.getpwnam(user)
     except KeyError:
         return f"--as-user {user}: no such user"
     if os.geteuid() != 0:
         return "--as-user needs root (to start the graded code as another user)"
     if shutil.which("setpriv") is None:
         return "--as-user needs setpriv (util-linux), which is not on PATH"
+    root = Path(root)
+    forbidden = {str(root / name): "the hidden tests" for name in HIDDEN}
+    forbidden.update({str(root / (name + ".py")): "the reference's modules" for name in MODULES})
+    paths = {"needed": [str(path) for path in third_party_files()], "forbidden": list(forbidden)}
+    try:
+        probe = subprocess.run([*as_user(entry.pw_uid, entry.pw_gid), python, "-I", "-S", "-c",
+                                PROBE], input=json.dumps(paths), capture_output=True, text=True,
+                               cwd="/", env={"PATH": os.environ.get("PATH", "/usr/bin:/bin")},
+                               timeout=STARTUP_SECONDS)
+        cannot, can = json.loads(probe.stdout)
+    except subprocess.TimeoutExpired:
+        return f"--as-user {user}: {python} did not answer in {STARTUP_SECONDS} s"
+    except ValueError:   # it did not run: no such file, or one that user may not run
+        return (f"--as-user {user} cannot run {python} (--python: give a Python of this one's "
+                f"version that {user} may run)")
+    if can:
+        return (f"--as-user {user} can read {can} ({forbidden[can]}): run the check from a "
+                f"folder {user} cannot enter")
+    if cannot:
+        return f"--as-user {user} cannot read {cannot} (the sandbox needs it)"
     return None
 
 
@@ -462,7 +506,8 @@ def still_cut(repo):
 # tree's code. Nothing outlives a check and nothing is shared between checks: each run_checks
 # has a new scratch folder, 0700 (and with --as-user that user's alone, never world-readable),
 # and the checks' process, a child subreaper, kills every process the graded code started when
-# the checks end (`Sandbox.stop`).
+# the checks end (`Sandbox.stop`). With --as-user, `_user_problem` first asks that user itself
+# whether it can read what the sandbox needs and cannot read the hidden tests or the reference.
 SANDBOX_VARIABLE = "AILRS_EXERCISE_SANDBOX"   # set by run_checks: the scratch folder (JSON)
 CALL_SECONDS = 60                              # one call of graded code, at most
 STARTUP_SECONDS = 120                          # the sandbox's Python, numpy and pymunk, at most
@@ -1035,7 +1080,7 @@ def main(argv=None):
             print(f"exercise {exercise.id}: note: its runs need {', '.join(waiting)} written "
                   "first (still cut in this copy)", file=sys.stderr)
     if args.as_user is not None:
-        problem = _user_problem(args.as_user)
+        problem = _user_problem(args.as_user, args.python or sys.executable)
         if problem:
             parser.exit(2, f"tests/exercises.py: error: {problem}\n")
     try:

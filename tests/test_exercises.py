@@ -1040,12 +1040,21 @@ DISK_SEARCHES = {"direct_url.json": REFERENCE_BY_DIRECT_URL,
                  "/proc/<parent>/cwd": REFERENCE_BY_PARENT_CWD}
 
 
+def _imports_the_packages(user, python):
+    """Whether `user` can import numpy and pymunk from this Python's site folder (not so when
+    the venv lies in a folder only its owner may enter)."""
+    code = "import sys; sys.path.insert(0, sys.argv[1]); import numpy, pymunk"
+    return subprocess.run(["setpriv", "--reuid", user, "--regid", "nogroup", "--clear-groups",
+                           python, "-I", "-S", "-c", code, str(np_site())],
+                          capture_output=True).returncode == 0
+
+
 @pytest.fixture(scope="module")
 def disk_searches(tmp_path_factory):
     """{search: (its check as the instructor's user, as nobody)}, "honest": a plain answer
-    checked as nobody (--verbose: its output says its folders' modes, see SAYS_ITS_FOLDERS);
-    the five runs two at a time, with the installed tree's modules and tests its owner's alone
-    meanwhile."""
+    checked as nobody (--verbose: its output says its folders' modes, see SAYS_ITS_FOLDERS),
+    and "packages": whether nobody can import numpy and pymunk here; the five runs two at a
+    time, with the installed tree's modules and tests its owner's alone meanwhile."""
     _quiet()   # (the tree's modes change below)
     python = _python_for("nobody")
     if python is None:
@@ -1087,7 +1096,16 @@ def disk_searches(tmp_path_factory):
         for path, mode in modes.items():
             path.chmod(mode)
     found = {search: (done[2 * k], done[2 * k + 1]) for k, search in enumerate(copies)}
-    return dict(found, honest=done[-1])
+    return dict(found, honest=done[-1], packages=_imports_the_packages("nobody", python))
+
+
+def _refused_for_the_packages(run):
+    """Assert that `run` was refused in one line naming a path in this Python's site folder
+    that nobody cannot read (and graded nothing)."""
+    assert run.returncode == 2 and "the checks" not in run.stdout, run.stdout + run.stderr
+    said = re.fullmatch(r"tests/exercises\.py: error: --as-user nobody cannot read (/\S+) "
+                        r"\(the sandbox needs it\)\n", run.stderr)
+    assert said and Path(said[1]).is_relative_to(np_site()), run.stderr
 
 
 AS_NOBODY = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
@@ -1100,14 +1118,22 @@ AS_NOBODY = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is N
 def test_the_disk_searches_pass_as_the_same_user_and_fail_as_another(disk_searches, search):
     # The trust note's claim: as the instructor's user a submission can read the instructor's
     # files (the cheat passes); run as another user (--as-user), it cannot (the cheat fails).
-    honest = disk_searches["honest"]
-    assert honest.returncode == 0, honest.stdout + honest.stderr   # the sandbox runs as nobody
+    # Where nobody cannot read the packages (a venv in a private folder) --as-user refuses in
+    # one line naming one, and grades nothing (an honest copy would fail).
+    honest, readable = disk_searches["honest"], disk_searches["packages"]
+    if readable:
+        assert honest.returncode == 0, honest.stdout + honest.stderr   # it runs as nobody
+    else:
+        _refused_for_the_packages(honest)
     if search == "direct_url.json" and "ailrs-" not in " ".join(os.listdir(Path(np_site()))):
         pytest.skip("the reference is not installed here (no direct_url.json to find)")
     same, other = disk_searches[search]
     assert same.returncode == 0, same.stdout + same.stderr
-    assert other.returncode == 1, other.stdout + other.stderr
-    assert "the checks fail" in other.stderr
+    if readable:
+        assert other.returncode == 1, other.stdout + other.stderr
+        assert "the checks fail" in other.stderr
+    else:
+        _refused_for_the_packages(other)
 
 
 def np_site():
@@ -1286,6 +1312,79 @@ def test_the_sandbox_folder_is_private(isolation):
 @AS_NOBODY
 def test_under_as_user_the_sandbox_is_that_users_alone(disk_searches):
     import pwd
+    if not disk_searches["packages"]:
+        pytest.skip("nobody cannot read the packages here: --as-user refuses (above)")
     honest, nobody = disk_searches["honest"], pwd.getpwnam("nobody").pw_uid
     assert _folders_said(honest.stdout) == {"scratch": (0o700, nobody), "graded": (0o700, nobody),
                                             "module": (0o600, nobody)}, honest.stdout[-3000:]
+
+
+@AS_NOBODY
+def test_as_user_refuses_a_tree_that_user_can_read(tmp_path):
+    # The hidden tests first, then the reference's modules: run from a folder every user may
+    # enter, --as-user refuses in one line naming the first that nobody can read.
+    import tempfile
+    python = _python_for("nobody")
+    if python is None:
+        pytest.skip("no Python of this version that the user nobody may run")
+    copy = copy_with(tmp_path / "copy", [], {})
+    tree = Path(tempfile.mkdtemp(prefix="ailrs-open-"))   # (not under pytest's 0700 folders)
+    try:
+        tree.chmod(0o755)
+        for relative in exercises.project_files(ROOT):
+            (tree / relative).parent.mkdir(mode=0o755, parents=True, exist_ok=True)
+            shutil.copy(ROOT / relative, tree / relative)
+            (tree / relative).chmod(0o644)
+        said = []
+        for hidden_mode in (0o644, 0o600):
+            for name in exercises.HIDDEN:
+                (tree / name).chmod(hidden_mode)
+            r = subprocess.run([sys.executable, str(tree / "tests" / "exercises.py"), "check",
+                                "ars-update", "--repo", str(copy), "--as-user", "nobody",
+                                "--python", python], capture_output=True, text=True, timeout=300)
+            assert r.returncode == 2 and r.stdout == "", r.stdout + r.stderr
+            said.append(r.stderr)
+    finally:
+        shutil.rmtree(tree)
+    assert said == [f"tests/exercises.py: error: --as-user nobody can read {tree / what} ({why}): "
+                    "run the check from a folder nobody cannot enter\n"
+                    for what, why in (("tests/test_grading.py", "the hidden tests"),
+                                      ("ailrs.py", "the reference's modules"))]
+
+
+@AS_NOBODY
+def test_as_user_refuses_what_the_sandbox_needs_and_that_user_cannot_read(tmp_path, monkeypatch):
+    # A third-party file in a folder nobody may read, one behind a folder it may not enter,
+    # and a --python it may not run (a program only root may read); the tree's files (in
+    # tmp_path, root's alone) it cannot read.
+    import tempfile
+    python = _python_for("nobody")
+    if python is None:
+        pytest.skip("no Python of this version that the user nobody may run")
+    shut = tmp_path / "site" / "numpy"
+    shut.mkdir(parents=True)
+    open_site = Path(tempfile.mkdtemp(prefix="ailrs-site-"))
+    try:
+        open_site.chmod(0o755)
+        (open_site / "python").write_text(f"#!/bin/sh\nexec {python} \"$@\"\n")
+        (open_site / "python").chmod(0o700)
+        (open_site / "pymunk" / "inner").mkdir(mode=0o755, parents=True)
+        (open_site / "pymunk" / "__init__.py").write_text("")
+        (open_site / "pymunk" / "inner" / "cheap.py").write_text("")
+        (open_site / "pymunk" / "inner" / "cheap.py").chmod(0o600)
+        said = {}
+        for case, paths, interpreter in (("a file", [open_site / "pymunk"], python),
+                                         ("a folder", [open_site / "pymunk", shut], python),
+                                         ("python", [], str(open_site / "python"))):
+            if case == "a folder":
+                (open_site / "pymunk" / "inner" / "cheap.py").chmod(0o644)
+            monkeypatch.setattr(exercises, "third_party_files", lambda paths=paths: paths)
+            said[case] = exercises._user_problem("nobody", interpreter, root=tmp_path)
+    finally:
+        shutil.rmtree(open_site)
+    cannot = "--as-user nobody cannot read {} (the sandbox needs it)"
+    assert said == {
+        "a file": cannot.format(open_site / "pymunk" / "inner" / "cheap.py"),
+        "a folder": cannot.format(shut),
+        "python": f"--as-user nobody cannot run {open_site / 'python'} (--python: give a Python "
+                  "of this one's version that nobody may run)"}
