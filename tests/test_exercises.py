@@ -1114,11 +1114,21 @@ DISK_SEARCHES = {"direct_url.json": REFERENCE_BY_DIRECT_URL,
                  "/proc/<parent>/cwd": REFERENCE_BY_PARENT_CWD}
 
 
+def _imports_the_packages(user, python):
+    """Whether `user` can import numpy and pymunk from this Python's site folder (not so when
+    the venv lies in a folder only its owner may enter)."""
+    code = "import sys; sys.path.insert(0, sys.argv[1]); import numpy, pymunk"
+    return subprocess.run(["setpriv", "--reuid", user, "--regid", "nogroup", "--clear-groups",
+                           python, "-I", "-S", "-c", code, str(np_site())],
+                          capture_output=True).returncode == 0
+
+
 @pytest.fixture(scope="module")
 def disk_searches(tmp_path_factory):
-    """{search: (its check as the instructor's user, as nobody)}, and "honest": a plain answer
-    checked as nobody; the five runs two at a time, with the installed tree's modules and tests
-    its owner's alone meanwhile."""
+    """{search: (its check as the instructor's user, as nobody)}, "honest": a plain answer
+    checked as nobody (--verbose: its output says its folders' modes, see SAYS_ITS_FOLDERS),
+    and "packages": whether nobody can import numpy and pymunk here; the five runs two at a
+    time, with the installed tree's modules and tests its owner's alone meanwhile."""
     _quiet()   # (the tree's modes change below)
     python = _python_for("nobody")
     if python is None:
@@ -1134,15 +1144,15 @@ def disk_searches(tmp_path_factory):
         shutil.copy2(ROOT / relative, reference / relative)
     copies = {search: _cheat_copy(root / f"copy{k}", _ars(body), "")
               for k, (search, body) in enumerate(DISK_SEARCHES.items())}
-    honest = _cheat_copy(root / "honest", _ars(None), "")
+    honest = _cheat_copy(root / "honest", _ars(SAYS_ITS_FOLDERS + CORRECT["ars-update"][2]), "")
     root.chmod(0o755)
     tool = reference / "tests" / "exercises.py"
 
-    def run(copy_and_user):
-        copy, user = copy_and_user
+    def run(copy_user_and_more):
+        copy, user, *more = copy_user_and_more
         return subprocess.run([sys.executable, str(tool), "check", "ars-update", "--repo",
                                str(copy), *(["--as-user", user, "--python", python] if user
-                                            else [])],
+                                            else []), *more],
                               capture_output=True, text=True, timeout=300, cwd=reference)
     runs = [(copy, user) for copy in copies.values() for user in (None, "nobody")]
     # The installed package's direct_url.json points at this tree: its modules and tests become
@@ -1155,29 +1165,49 @@ def disk_searches(tmp_path_factory):
         path.chmod(0o700 if path.is_dir() else 0o600)
     try:
         with ThreadPoolExecutor(max_workers=2) as pool:
-            done = list(pool.map(run, runs + [(honest, "nobody")]))
+            done = list(pool.map(run, runs + [(honest, "nobody", "--verbose")]))
     finally:
         for path, mode in modes.items():
             path.chmod(mode)
     found = {search: (done[2 * k], done[2 * k + 1]) for k, search in enumerate(copies)}
-    return dict(found, honest=done[-1])
+    return dict(found, honest=done[-1], packages=_imports_the_packages("nobody", python))
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
-                    or subprocess.run(["id", "nobody"], capture_output=True).returncode,
-                    reason="needs root, setpriv and the user nobody")
+def _refused_for_the_packages(run):
+    """Assert that `run` was refused in one line naming a path in this Python's site folder
+    that nobody cannot read (and graded nothing)."""
+    assert run.returncode == 2 and "the checks" not in run.stdout, run.stdout + run.stderr
+    said = re.fullmatch(r"tests/exercises\.py: error: --as-user nobody cannot read (/\S+) "
+                        r"\(the sandbox needs it\)\n", run.stderr)
+    assert said and Path(said[1]).is_relative_to(np_site()), run.stderr
+
+
+AS_NOBODY = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None
+                               or subprocess.run(["id", "nobody"], capture_output=True).returncode,
+                               reason="needs root, setpriv and the user nobody")
+
+
+@AS_NOBODY
 @pytest.mark.parametrize("search", DISK_SEARCHES)
 def test_the_disk_searches_pass_as_the_same_user_and_fail_as_another(disk_searches, search):
     # The trust note's claim: as the instructor's user a submission can read the instructor's
     # files (the cheat passes); run as another user (--as-user), it cannot (the cheat fails).
-    honest = disk_searches["honest"]
-    assert honest.returncode == 0, honest.stdout + honest.stderr   # the sandbox runs as nobody
+    # Where nobody cannot read the packages (a venv in a private folder) --as-user refuses in
+    # one line naming one, and grades nothing (an honest copy would fail).
+    honest, readable = disk_searches["honest"], disk_searches["packages"]
+    if readable:
+        assert honest.returncode == 0, honest.stdout + honest.stderr   # it runs as nobody
+    else:
+        _refused_for_the_packages(honest)
     if search == "direct_url.json" and "ailrs-" not in " ".join(os.listdir(Path(np_site()))):
         pytest.skip("the reference is not installed here (no direct_url.json to find)")
     same, other = disk_searches[search]
     assert same.returncode == 0, same.stdout + same.stderr
-    assert other.returncode == 1, other.stdout + other.stderr
-    assert "the checks fail" in other.stderr
+    if readable:
+        assert other.returncode == 1, other.stdout + other.stderr
+        assert "the checks fail" in other.stderr
+    else:
+        _refused_for_the_packages(other)
 
 
 def np_site():
@@ -1267,3 +1297,168 @@ def test_a_copys_readme_is_left_without_its_key_blocks(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "2 skipped" in r.stdout, r.stdout + r.stderr
     assert "a student's copy" in r.stdout, r.stdout
+
+
+# ------------------------------------------------------------------ isolation
+# The graded code says, on its stderr (the sandbox's log, which --verbose shows), the mode and
+# owner of its scratch folder, of the graded modules' folder and of its module.
+SAYS_ITS_FOLDERS = """\
+import os, sys
+here = os.path.abspath(__file__)
+for role, path in (("scratch", os.path.dirname(os.path.dirname(here))),
+                   ("graded", os.path.dirname(here)), ("module", here)):
+    info = os.stat(path)
+    print("the sandbox's", role, oct(info.st_mode & 0o7777), info.st_uid, file=sys.stderr)
+"""
+# Once a sandbox: a process out of its group by a double fork and os.setsid, and one started
+# in a session of its own, each writing its pid to PIDS and then sleeping for a minute.
+STARTS_TWO_SLEEPERS = """\
+import os, subprocess, sys, time
+if not os.path.exists(PIDS):
+    open(PIDS, "w").close()
+    if os.fork() == 0:
+        os.setsid()
+        if os.fork() == 0:
+            with open(PIDS, "a") as pids:
+                pids.write(f"{os.getpid()} ")
+            time.sleep(60)
+        os._exit(0)
+    os.wait()
+    subprocess.Popen([sys.executable, "-I", "-S", "-c", "import os, sys, time; "
+                      "open(sys.argv[1], 'a').write(f'{os.getpid()} '); time.sleep(60)", PIDS],
+                     start_new_session=True)
+    while len(open(PIDS).read().split()) < 2:
+        time.sleep(0.01)
+"""
+
+
+def _folders_said(output):
+    """{role: (mode, owner's uid)} from SAYS_ITS_FOLDERS's lines in a --verbose check's output."""
+    return {role: (int(mode, 8), int(uid)) for role, mode, uid in
+            re.findall(r"^the sandbox's (\w+) 0o([0-7]+) (\d+)$", output, flags=re.M)}
+
+
+def _running(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def isolation(tmp_path_factory):
+    """(the --verbose check of a correct ars-update that says its folders and starts two
+    sleepers, the file of their pids)."""
+    folder = tmp_path_factory.mktemp("isolation")
+    pids = folder / "pids"
+    body = SAYS_ITS_FOLDERS + STARTS_TWO_SLEEPERS.replace("PIDS", repr(str(pids)))
+    copy = _cheat_copy(folder / "copy", _ars(body + CORRECT["ars-update"][2]), "")
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "exercises.py"), "check",
+                        "ars-update", "--repo", str(copy), "--verbose"],
+                       capture_output=True, text=True, timeout=300)
+    return r, pids
+
+
+def test_no_process_the_graded_code_started_outlives_its_check(isolation):
+    import signal
+    import time
+    r, pids = isolation
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr
+    started = [int(word) for word in pids.read_text().split()]
+    assert len(started) == 2, started
+    deadline = time.monotonic() + 1.0
+    while [pid for pid in started if _running(pid)] and time.monotonic() < deadline:
+        time.sleep(0.02)
+    alive = [pid for pid in started if _running(pid)]
+    for pid in alive:   # (a grader that let them live: they are this test's to end)
+        os.kill(pid, signal.SIGKILL)
+    assert alive == [], f"{alive} of {started} still running after the check"
+
+
+def test_the_sandbox_folder_is_private(isolation):
+    r, _ = isolation
+    me = os.getuid()
+    assert _folders_said(r.stdout) == {"scratch": (0o700, me), "graded": (0o700, me),
+                                       "module": (0o600, me)}, r.stdout[-3000:]
+
+
+@AS_NOBODY
+def test_under_as_user_the_sandbox_is_that_users_alone(disk_searches):
+    import pwd
+    if not disk_searches["packages"]:
+        pytest.skip("nobody cannot read the packages here: --as-user refuses (above)")
+    honest, nobody = disk_searches["honest"], pwd.getpwnam("nobody").pw_uid
+    assert _folders_said(honest.stdout) == {"scratch": (0o700, nobody), "graded": (0o700, nobody),
+                                            "module": (0o600, nobody)}, honest.stdout[-3000:]
+
+
+@AS_NOBODY
+def test_as_user_refuses_a_tree_that_user_can_read(tmp_path):
+    # The hidden tests first, then the reference's modules: run from a folder every user may
+    # enter, --as-user refuses in one line naming the first that nobody can read.
+    import tempfile
+    python = _python_for("nobody")
+    if python is None:
+        pytest.skip("no Python of this version that the user nobody may run")
+    copy = copy_with(tmp_path / "copy", [], {})
+    tree = Path(tempfile.mkdtemp(prefix="ailrs-open-"))   # (not under pytest's 0700 folders)
+    try:
+        tree.chmod(0o755)
+        for relative in exercises.project_files(ROOT):
+            (tree / relative).parent.mkdir(mode=0o755, parents=True, exist_ok=True)
+            shutil.copy(ROOT / relative, tree / relative)
+            (tree / relative).chmod(0o644)
+        said = []
+        for hidden_mode in (0o644, 0o600):
+            for name in exercises.HIDDEN:
+                (tree / name).chmod(hidden_mode)
+            r = subprocess.run([sys.executable, str(tree / "tests" / "exercises.py"), "check",
+                                "ars-update", "--repo", str(copy), "--as-user", "nobody",
+                                "--python", python], capture_output=True, text=True, timeout=300)
+            assert r.returncode == 2 and r.stdout == "", r.stdout + r.stderr
+            said.append(r.stderr)
+    finally:
+        shutil.rmtree(tree)
+    assert said == [f"tests/exercises.py: error: --as-user nobody can read {tree / what} ({why}): "
+                    "run the check from a folder nobody cannot enter\n"
+                    for what, why in (("tests/test_grading.py", "the hidden tests"),
+                                      ("ailrs.py", "the reference's modules"))]
+
+
+@AS_NOBODY
+def test_as_user_refuses_what_the_sandbox_needs_and_that_user_cannot_read(tmp_path, monkeypatch):
+    # A third-party file in a folder nobody may read, one behind a folder it may not enter,
+    # and a --python it may not run (a program only root may read); the tree's files (in
+    # tmp_path, root's alone) it cannot read.
+    import tempfile
+    python = _python_for("nobody")
+    if python is None:
+        pytest.skip("no Python of this version that the user nobody may run")
+    shut = tmp_path / "site" / "numpy"
+    shut.mkdir(parents=True)
+    open_site = Path(tempfile.mkdtemp(prefix="ailrs-site-"))
+    try:
+        open_site.chmod(0o755)
+        (open_site / "python").write_text(f"#!/bin/sh\nexec {python} \"$@\"\n")
+        (open_site / "python").chmod(0o700)
+        (open_site / "pymunk" / "inner").mkdir(mode=0o755, parents=True)
+        (open_site / "pymunk" / "__init__.py").write_text("")
+        (open_site / "pymunk" / "inner" / "cheap.py").write_text("")
+        (open_site / "pymunk" / "inner" / "cheap.py").chmod(0o600)
+        said = {}
+        for case, paths, interpreter in (("a file", [open_site / "pymunk"], python),
+                                         ("a folder", [open_site / "pymunk", shut], python),
+                                         ("python", [], str(open_site / "python"))):
+            if case == "a folder":
+                (open_site / "pymunk" / "inner" / "cheap.py").chmod(0o644)
+            monkeypatch.setattr(exercises, "third_party_files", lambda paths=paths: paths)
+            said[case] = exercises._user_problem("nobody", interpreter, root=tmp_path)
+    finally:
+        shutil.rmtree(open_site)
+    cannot = "--as-user nobody cannot read {} (the sandbox needs it)"
+    assert said == {
+        "a file": cannot.format(open_site / "pymunk" / "inner" / "cheap.py"),
+        "a folder": cannot.format(shut),
+        "python": f"--as-user nobody cannot run {open_site / 'python'} (--python: give a Python "
+                  "of this one's version that nobody may run)"}
