@@ -272,7 +272,8 @@ def handout(text):
 
 # ------------------------------------------------------------------ an experiment's numbers
 ANSWERS = "answers.json"        # in a student's copy: the numbers its experiments ask for
-ANSWERS_BYTES = 1 << 20
+ANSWERS_BYTES = 1 << 20          # its size, at most
+ANSWERS_DEPTH = 8               # arrays and objects inside each other in it, at most
 FIGURE = re.compile(r"`([a-z0-9_]+)`\s+(-?\d+(?:\.\d+)?)\s+±\s+(\d+(?:\.\d+)?)")
 
 
@@ -296,16 +297,52 @@ def key_figures(root=ROOT):
     return figures
 
 
+def parse_answers(data):
+    """The JSON value of an ANSWERS file's bytes (UTF-8, a byte order mark allowed), read
+    strictly: ValueError for what is not plain JSON, a number that is not a finite float (NaN,
+    Infinity, 1e999, a 400-digit integer), arrays and objects nested deeper than ANSWERS_DEPTH,
+    and a key given twice in one object (which json would settle by keeping the last)."""
+    import json
+    text = data.decode("utf-8-sig")
+    # The depth before parsing (json's parser recurses: a deep file would overflow its stack),
+    # counted on the text with its strings left out.
+    bare = re.sub(r'"[^"\\]*(?:\\.[^"\\]*)*"', '""', text, flags=re.S)
+    depth = deepest = 0
+    for bracket in re.findall(r"[][{}]", bare):
+        depth += 1 if bracket in "[{" else -1
+        deepest = max(deepest, depth)
+    if deepest > ANSWERS_DEPTH:
+        raise ValueError(f"arrays and objects nest {deepest} deep (at most {ANSWERS_DEPTH})")
+
+    def number(text, kind):
+        if abs(float(text)) == float("inf"):   # (a 400-digit integer is past float's range)
+            shown = text if len(text) <= 20 else text[:12] + f"... ({len(text)} characters)"
+            raise ValueError(f"the number {shown} is not finite as a float")
+        return kind(text)
+
+    def constant(name):
+        raise ValueError(f"{name} is not a number (JSON has no NaN or Infinity)")
+
+    def unique(pairs):
+        seen = set()
+        for name, _ in pairs:
+            if name in seen:
+                raise ValueError(f"the key {name!r} is given twice in one object")
+            seen.add(name)
+        return dict(pairs)
+    return json.loads(text, parse_float=lambda t: number(t, float),
+                      parse_int=lambda t: number(t, int), parse_constant=constant,
+                      object_pairs_hook=unique)
+
+
 def read_answers(repo):
     """(the copy's ANSWERS as a dict, None), or (None, why it cannot be read)."""
-    import json
     path = Path(repo, ANSWERS)
     if not path.exists() and not path.is_symlink():
         return None, f"{ANSWERS} is missing (a fresh copy has one to fill in)"
     try:
-        text = read_module(path).decode("utf-8")
-        answers = json.loads(text)
-    except ValueError as error:   # a link, not a file, too large, not UTF-8, not JSON
+        answers = parse_answers(read_module(path, limit=ANSWERS_BYTES))
+    except ValueError as error:   # a link, not a file, too large, not UTF-8, not plain JSON
         return None, f"{ANSWERS}: {error}"
     if not isinstance(answers, dict):
         return None, f"{ANSWERS} is not a JSON object"
@@ -492,9 +529,10 @@ def region_functions(root=ROOT):
     return found
 
 
-def read_module(path):
-    """The bytes of a graded module, read through no link (O_NOFOLLOW) from a regular file
-    that has no other name; ValueError naming what is wrong."""
+def read_module(path, limit=MODULE_BYTES):
+    """The bytes of a graded module (or of another file of the copy's: its ANSWERS), read
+    through no link (O_NOFOLLOW) from a regular file that has no other name and at most `limit`
+    bytes; ValueError naming what is wrong."""
     try:
         # O_NONBLOCK: a fifo in a module's place must not hang the open
         fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
@@ -510,11 +548,11 @@ def read_module(path):
         if info.st_nlink != 1:
             raise ValueError(f"{path} has {info.st_nlink} names (a hard link): a copy's modules "
                              "are files of its own")
-        if info.st_size > MODULE_BYTES:
-            raise ValueError(f"{path} is {info.st_size} bytes (at most {MODULE_BYTES})")
-        data = os.read(fd, MODULE_BYTES + 1)
+        if info.st_size > limit:
+            raise ValueError(f"{path} is {info.st_size} bytes (at most {limit})")
+        data = os.read(fd, limit + 1)
         while len(data) < info.st_size:
-            chunk = os.read(fd, MODULE_BYTES + 1 - len(data))
+            chunk = os.read(fd, limit + 1 - len(data))
             if not chunk:
                 break
             data += chunk

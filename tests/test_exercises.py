@@ -1193,3 +1193,86 @@ def test_a_copys_readme_is_left_without_its_key_blocks(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "2 skipped" in r.stdout, r.stdout + r.stderr
     assert "a student's copy" in r.stdout, r.stdout
+
+
+# ------------------------------------------------------------------ answers and the key
+def _right_answers():
+    """The text of an answers.json with the key's figures: the template filled in, compact
+    and with its keys in order (the cases below edit it as text)."""
+    import json
+    answers = exercises.answers_template()
+    for exercise_id, figures in exercises.key_figures().items():
+        for name, (figure, _) in figures.items():
+            answers[exercise_id][name]["answer"] = figure
+    return json.dumps(answers, ensure_ascii=False)
+
+
+def _as_answer(value):
+    """The right answers with bc-flips' first number written as the JSON text `value`."""
+    right, figure = _right_answers(), exercises.key_figures()["bc-flips"]["switches_expert_seed0"]
+    old = f'"switches_expert_seed0": {{"question": '
+    start = right.index(old)
+    at = right.index(f'"answer": {figure[0]}', start) + len('"answer": ')
+    return right[:at] + value + right[at + len(str(figure[0])):]
+
+
+def _twice(right):
+    """The right answers with bc-flips' last answer given twice, first wrong: a reader that
+    keeps the last of a duplicate key would grade it right."""
+    figure = exercises.key_figures()["bc-flips"]["switches_bc_seed0"][0]
+    at = right.rindex(f'"answer": {figure}')
+    return right[:at] + '"answer": 0, ' + right[at:]
+
+
+DEEP = 100_000
+# (what, the bytes of answers.json, what its one line says): each is refused, not graded.
+UNREADABLE = [
+    ("NaN", lambda: _as_answer("NaN").encode(), "NaN"),
+    ("Infinity", lambda: _as_answer("Infinity").encode(), "Infinity"),
+    ("-Infinity", lambda: _as_answer("-Infinity").encode(), "Infinity"),
+    ("NaN beside the right answers", lambda: (_right_answers()[:-1] + ', "note": NaN}').encode(),
+     "NaN"),
+    ("a 400-digit integer", lambda: _as_answer("1" * 400).encode(), "not finite"),
+    ("1e999", lambda: _as_answer("1e999").encode(), "not finite"),
+    ("an answer nested 100000 deep", lambda: _as_answer("[" * DEEP + "]" * DEEP).encode(),
+     "deep"),
+    ("nine deep beside the right answers",
+     lambda: (_right_answers()[:-1] + ', "note": ' + "[" * 9 + "]" * 9 + "}").encode(), "deep"),
+    ("a key given twice", lambda: _twice(_right_answers()).encode(), "twice"),
+    ("3 MiB", lambda: (_right_answers() + " " * (3 << 20)).encode(), "bytes"),
+]
+
+
+@pytest.fixture(scope="module")
+def bc_flips_checked(tmp_path_factory):
+    """(a solved copy, the report of one run of bc-flips's checks on it): main grades the
+    numbers after the checks' run, which never reads answers.json, so one run stands for all."""
+    solved = exercises.write_student_copy(tmp_path_factory.mktemp("answers") / "solved", [])
+    foreign, report = exercises.run_checks([exercises.BY_ID["bc-flips"]], solved)
+    assert foreign is None and report["bc-flips"][0], report
+    return solved, report
+
+
+def _graded(checked, data, capsys, monkeypatch):
+    solved, report = checked
+    (solved / exercises.ANSWERS).write_bytes(data)
+    monkeypatch.setattr(exercises, "run_checks", lambda *args, **kwargs: (None, dict(report)))
+    code = exercises.main(["check", "bc-flips", "--repo", str(solved)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("what, data, says", UNREADABLE, ids=[u[0] for u in UNREADABLE])
+def test_an_answers_file_that_is_not_plain_json_is_refused_in_one_line(
+        bc_flips_checked, capsys, monkeypatch, what, data, says):
+    code, out, err = _graded(bc_flips_checked, data(), capsys, monkeypatch)
+    assert code == 1 and "Traceback" not in out + err, out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and f"{exercises.ANSWERS}: " in lines[0], err
+    assert "numbers right" not in lines[0] and says in lines[0], lines[0]   # never graded
+
+
+def test_an_answers_file_with_a_byte_order_mark_is_graded(bc_flips_checked, capsys, monkeypatch):
+    code, out, err = _graded(bc_flips_checked, b"\xef\xbb\xbf" + _right_answers().encode(),
+                             capsys, monkeypatch)
+    assert code == 0 and "answers.json: 3 of 3 numbers right" in out, out + err
