@@ -152,10 +152,8 @@ def algorithm_1(collect, demo_obs, demo_actions, t, theta, stat, disc, rng, hp, 
         else:   # DIAGNOSTIC, not imitation: 1 where the expert would have acted alike, else 0
             step_rewards = (oracle(policy_obs) == policy_actions).astype(np.float64)
         # Departure from the paper: a rollout's reward is the sum over its steps, not the mean
-        # (hp.rollout_reward "sum"; "mean" is the paper's E). The mean pays nothing for crashing
-        # early: a short episode with a few expert-like steps would score as well as a full
-        # one. (Every step's reward is > 0, so the sum also pays for staying in the episode, as
-        # an expert that does not crash does.)
+        # (hp.rollout_reward "sum"; "mean" is the paper's E). What the mean does is exercise
+        # rollout-reward's question; the README's key, under departure 2, has the answer.
         ends = np.cumsum([r.length for r in rollouts])[:-1]
         chunks = np.split(step_rewards, ends)
         returns = np.array([c.sum() if hp.rollout_reward == "sum" else c.mean() for c in chunks])

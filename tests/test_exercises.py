@@ -4,8 +4,9 @@ fails on a copy with its solution cut out and on typical wrong answers, and pass
 correct answers in other styles written without any argument check (with every other exercise
 cut out); `check` refuses a folder that is not a copy and fails loudly on modules from elsewhere;
 each cheat that needs nothing beyond the copy fails, and the two that search the disk fail when
-the graded code runs as another user; an experiment needs its numbers right; a fresh student's
-copy holds no complete answer; the handout splits into a sheet and a key."""
+the graded code runs as another user; an experiment needs its numbers right, in an answers.json
+read strictly; a fresh student's copy holds no complete answer, nor a figure or worded answer of
+the key; the handout splits into a sheet and a key."""
 
 import ast
 import os
@@ -653,18 +654,13 @@ def test_every_number_asked_for_has_the_keys_figure_from_its_runs():
             assert 0 < tolerance < abs(figure) or figure == 0, name
 
 
-def test_an_experiment_needs_its_numbers_right(tmp_path, capsys, monkeypatch):
+def test_an_experiment_needs_its_numbers_right(tmp_path, capsys, monkeypatch, bc_flips_checked):
     # The checks' run never reads answers.json (main grades the numbers after it): one run of
-    # bc-flips's checks on the solved copy stands for each answers.json below.
+    # bc-flips's checks on a solved copy stands for each answers.json below.
     solved = exercises.write_student_copy(tmp_path / "solved", [])
-    real, ran = exercises.run_checks, []
-
-    def once(*args, **kwargs):
-        if not ran:
-            ran.append(real(*args, **kwargs))
-        foreign, report = ran[0]
-        return foreign, dict(report)   # main writes the numbers' verdict into its report
-    monkeypatch.setattr(exercises, "run_checks", once)
+    real, (_, report) = exercises.run_checks, bc_flips_checked
+    # (main writes the numbers' verdict into its report: a copy of it each time)
+    monkeypatch.setattr(exercises, "run_checks", lambda *args, **kwargs: (None, dict(report)))
 
     def graded():
         code = exercises.main(["check", "bc-flips", "--repo", str(solved)])
@@ -672,7 +668,6 @@ def test_an_experiment_needs_its_numbers_right(tmp_path, capsys, monkeypatch):
         return code, out, err
     code, out, err = graded()
     assert code == 1 and "3 numbers right (switches_expert_seed0 has no number" in err, out + err
-    assert ran and ran[0][1]["bc-flips"][0], ran   # the checks themselves pass
     code, out, err = (fill_answers(solved), graded())[1]
     assert code == 0 and "answers.json: 3 of 3 numbers right" in out, err
     assert "for the instructor to read: does BC make few lane changes" in out
@@ -684,7 +679,6 @@ def test_an_experiment_needs_its_numbers_right(tmp_path, capsys, monkeypatch):
     (solved / exercises.ANSWERS).symlink_to(outside)
     code, out, err = graded()
     assert code == 1 and "is a link" in err, err
-    assert len(ran) == 1
     # A blank copy whose numbers are right still fails: the checks of the switch come first
     # (end to end, the command line itself).
     monkeypatch.setattr(exercises, "run_checks", real)
@@ -1183,16 +1177,13 @@ def test_a_copys_readme_is_left_without_its_key_blocks(tmp_path):
     inside = [line for line in key.splitlines() if line.strip() and not line.startswith("#")
               and line not in sheet.splitlines()]
     assert not [line for line in inside if line in copied]
-    # The copy's README tests skip what its README lacks (here two sections cut by hand).
-    text = (real / "README.md").read_text(encoding="utf-8")
-    for title in ("The paper's comparison at six seeds", "Against GAIL"):
-        text = text.replace(f"### {title}\n", "### (left out)\n")
-    (real / "README.md").write_text(text, encoding="utf-8")
+    # The copy's README tests of what the key blocks hold pass, and skip what its README lacks:
+    # the sample log, which three of them read.
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
-                        "tests/test_readme.py", "-k", "figures or gail"], cwd=real,
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "2 skipped" in r.stdout, r.stdout + r.stderr
-    assert "a student's copy" in r.stdout, r.stdout
+                        "tests/test_readme.py", "-k", "figures or screen or sample or answers"],
+                       cwd=real, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "2 passed, 3 skipped" in r.stdout, r.stdout + r.stderr
+    assert "SKIPPED [3]" in r.stdout and "a student's copy: the block after" in r.stdout, r.stdout
 
 
 # ------------------------------------------------------------------ answers and the key
@@ -1209,17 +1200,19 @@ def _right_answers():
 
 def _as_answer(value):
     """The right answers with bc-flips' first number written as the JSON text `value`."""
-    right, figure = _right_answers(), exercises.key_figures()["bc-flips"]["switches_expert_seed0"]
-    old = f'"switches_expert_seed0": {{"question": '
-    start = right.index(old)
-    at = right.index(f'"answer": {figure[0]}', start) + len('"answer": ')
-    return right[:at] + value + right[at + len(str(figure[0])):]
+    import json
+    right = _right_answers()
+    figure = json.dumps(exercises.key_figures()["bc-flips"]["switches_expert_seed0"][0])
+    at = right.index(f'"answer": {figure}', right.index('"switches_expert_seed0"'))
+    at += len('"answer": ')
+    return right[:at] + value + right[at + len(figure):]
 
 
 def _twice(right):
     """The right answers with bc-flips' last answer given twice, first wrong: a reader that
     keeps the last of a duplicate key would grade it right."""
-    figure = exercises.key_figures()["bc-flips"]["switches_bc_seed0"][0]
+    import json
+    figure = json.dumps(exercises.key_figures()["bc-flips"]["switches_bc_seed0"][0])
     at = right.rindex(f'"answer": {figure}')
     return right[:at] + '"answer": 0, ' + right[at:]
 
@@ -1245,8 +1238,9 @@ UNREADABLE = [
 
 @pytest.fixture(scope="module")
 def bc_flips_checked(tmp_path_factory):
-    """(a solved copy, the report of one run of bc-flips's checks on it): main grades the
-    numbers after the checks' run, which never reads answers.json, so one run stands for all."""
+    """(a solved copy, the report of one run of bc-flips's checks on it, which pass): main
+    grades the numbers after the checks' run, which never reads answers.json, so this one run
+    stands for every answers.json of the tests of the numbers."""
     solved = exercises.write_student_copy(tmp_path_factory.mktemp("answers") / "solved", [])
     foreign, report = exercises.run_checks([exercises.BY_ID["bc-flips"]], solved)
     assert foreign is None and report["bc-flips"][0], report
@@ -1254,6 +1248,8 @@ def bc_flips_checked(tmp_path_factory):
 
 
 def _graded(checked, data, capsys, monkeypatch):
+    """main's (exit code, stdout, stderr) of checking bc-flips on the solved copy whose
+    answers.json is `data`."""
     solved, report = checked
     (solved / exercises.ANSWERS).write_bytes(data)
     monkeypatch.setattr(exercises, "run_checks", lambda *args, **kwargs: (None, dict(report)))
@@ -1276,3 +1272,192 @@ def test_an_answers_file_with_a_byte_order_mark_is_graded(bc_flips_checked, caps
     code, out, err = _graded(bc_flips_checked, b"\xef\xbb\xbf" + _right_answers().encode(),
                              capsys, monkeypatch)
     assert code == 0 and "answers.json: 3 of 3 numbers right" in out, out + err
+
+
+# What a student's copy must not hold: the key's figures and its worded answers. A figure is
+# the key's (EXERCISES.md's) answers.json figure of an experiment, or one stated in the same
+# clause as one ("agreement 0.79, 0.76 with `ce` against 0.77, 0.74 with `ls`"); it is found as
+# a number token. A worded answer is a run of RUN words, in order, of the key's prose
+# (EXERCISES.md's blocks under an exercise, every block of README.md's; not their logs and
+# tables, whose words are labels, nor their code spans, which name code and commands the sheet
+# names too).
+RUN = 6
+# Where, by looking, a figure of the key stands in a copy for a reason of its own: (file, the
+# figure's context there, why). Beside these, a copy's numbers that are code (a Python number
+# literal: a parameter, or a test's input) and tests/golden.json (the pinned numbers of runs of
+# a few iterations) are not statements of a run's result.
+FIGURES_ELSEWHERE = [
+    ("README.md", r"(?m)^\| (?:expert|AILRS|BC) \|.*$",
+     "the first screen's comparison, of the run the README reports (seed 0, 16 rays): its "
+     "agreement and BC's are figures the key compares an experiment with, not the answer"),
+    ("README.md", r"random\s+actions: [\d.]+ km/h, [\d.]+ collisions/100",
+     "expert.py --compare's random actions, not a policy's switches"),
+    ("ailrs.py", r":3\.0f\}", "a format"),
+    ("tests/bench.py", r"\(3\.0x\)|0\.79-1\.02 s an iteration|4\.5-6\.3x",
+     "speeds and times of the benchmarks"),
+    ("tests/test_ailrs.py", r"D = 0\.5 for action 0, 0\.75 for action 1|\(0\.75 - [01]\)",
+     "a discriminator's D, computed by hand in a test"),
+]
+# The same for the key's words: (file, a phrase that holds the run, why).
+WORDS_ELSEWHERE = [
+    ("EXERCISES.md", "far enough into the next lane",
+     "the sheet's lidar-rays check says what it tests (the key adds what 360 rays do)"),
+    ("tests/bench.py", "this project's 2-core machine, shared with other",
+     "the machine the figures come from, as the peer-gail key describes it"),
+]
+
+
+def key_figures_stated():
+    """{a figure as the key prints it: the experiments whose key states it}."""
+    _, key = exercises.handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
+    asked, stated = exercises.key_figures(), {}
+    for part in re.split(r"^(?=## )", key, flags=re.M):
+        named = re.match(r"## \d+\. `([\w-]+)`", part)
+        if not named or named[1] not in asked:
+            continue
+        printed = {re.search(rf"`{name}`\s+(\S+) ±", part)[1] for name in asked[named[1]]}
+        said = re.sub(r"^- \*\*answers\.json\*\*:.*?(?=^- |\Z)", "", part, flags=re.M | re.S)
+        said = re.sub(r"\n[ \t]+", " ", said)   # an item wrapped over lines as one
+        for clause in re.split(r"[;:\n]|\.\s", said):
+            figures = re.findall(r"(?<![\d.])\d+\.\d+(?!\.?\d)", clause)
+            for figure in figures if printed & set(figures) else []:
+                stated.setdefault(figure, set()).add(named[1])
+        for figure in printed:
+            stated.setdefault(figure, set()).add(named[1])
+    return stated
+
+
+def _words(text):
+    return re.findall(r"[^\W\d_]+", text.lower())
+
+
+def _runs(words):
+    """The runs of RUN words in `words` that are words, not a formula's letters (at least
+    three words of two letters or more)."""
+    runs = (tuple(words[i:i + RUN]) for i in range(len(words) - RUN + 1))
+    return {run for run in runs if sum(len(word) > 1 for word in run) >= 3}
+
+
+def key_runs():
+    """{a run of RUN words of the key's prose: where in the key}."""
+    def prose(text):
+        kept, fenced = [], False
+        for line in text.splitlines():
+            if line.strip().startswith("```"):
+                fenced = not fenced
+            elif not fenced and not line.lstrip().startswith(("|", "#")):
+                kept.append(line)
+        return re.split(r"`[^`]*`", "\n".join(kept))   # a code span ends a run
+    parts = {}
+    _, key = exercises.handout((ROOT / "EXERCISES.md").read_text(encoding="utf-8"))
+    for part in re.split(r"^(?=## )", key, flags=re.M):
+        named = re.match(r"## \d+\. `([\w-]+)`", part)
+        if named:
+            parts[f"EXERCISES.md's key of {named[1]}"] = part
+    parts["README.md's key blocks"] = exercises.handout(
+        (ROOT / "README.md").read_text(encoding="utf-8"))[1]
+    found = {}
+    for where, text in parts.items():
+        for piece in prose(text):
+            for run in _runs(_words(piece)):
+                found.setdefault(run, where)
+    return found
+
+
+def _number_literals_blanked(text):
+    """A Python source with its number literals replaced by '#'s (ast's columns count the
+    line's UTF-8 bytes)."""
+    lines = [bytearray(line) for line in text.encode("utf-8").splitlines(keepends=True)]
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, ast.Constant) and type(node.value) in (int, float, complex):
+            start, end = node.col_offset, node.end_col_offset   # (a literal is on one line)
+            lines[node.lineno - 1][start:end] = b"#" * (end - start)
+    return b"".join(lines).decode("utf-8")
+
+
+def test_a_fresh_student_copy_holds_none_of_the_keys_answers(tmp_path):
+    copy = exercises.write_student_copy(tmp_path / "copy", IMPLEMENT)
+    texts = {p.relative_to(copy).as_posix(): p.read_text(encoding="utf-8")
+             for p in sorted(copy.rglob("*")) if p.is_file()}
+    figures = key_figures_stated()
+    asked = {f"{figure:g}" for named in exercises.key_figures().values()
+             for figure, _ in named.values()}
+    assert asked <= {f"{float(f):g}" for f in figures} and len(figures) > len(asked), figures
+    runs = key_runs()
+    assert len(runs) > 500, len(runs)
+    token = re.compile(r"(?<![\d.])(?:%s)(?!\.?\d)" % "|".join(map(re.escape, figures)))
+    found = []
+    for name, text in texts.items():
+        if name == "tests/golden.json" or not token.search(text):
+            continue
+        if name.endswith(".py"):
+            text = _number_literals_blanked(text)
+        for file, context, _ in FIGURES_ELSEWHERE:
+            if file == name:
+                text = re.sub(context, lambda m: "#" * len(m[0]), text)
+        for match in token.finditer(text):
+            line = text.count("\n", 0, match.start()) + 1
+            found.append(f"{name}:{line}: {match[0]} (the key of {', '.join(figures[match[0]])})")
+    excused = {name: _runs(_words(phrase)) for name, phrase, _ in WORDS_ELSEWHERE}
+    for name, text in texts.items():
+        words = _words(text)
+        for run in set(zip(*(words[i:] for i in range(RUN)))) & runs.keys():
+            if run not in excused.get(name, ()):
+                found.append(f"{name}: {' '.join(run)!r} ({runs[run]})")
+    assert not found, "\n".join(sorted(found))
+
+
+# What the README's key blocks say, checked here: a student's copy has tests/test_readme.py,
+# which must not quote them.
+def test_the_readmes_key_blocks_hold_the_answers_and_agree_with_their_runs():
+    import test_readme as readme
+    text = readme.readme()
+    student = readme.without_key(text)
+    kept = " ".join("\n".join(student).split())
+    marked = " ".join(" ".join(line for line in text.splitlines() if line not in student).split())
+    # the answers: the six seeds' table, the learning curve and the sample log, the oracle's
+    # runs and conclusion, DAgger's ceiling, BC's switches against the expert's, only alpha/nu
+    # mattering, the mean's effect on a crash, the GAIL comparison
+    for answer in ("| seed | speed km/h", "| learning curve, iteration |", readme.SAMPLE_RUN,
+                   "It climbs and the seeds draw together", "agreement, oracle reward",
+                   "stops AILRS short", "about 0.86", "BC switches", "only the ratio α/ν matters",
+                   "crashing early", "7.6 times less CPU"):
+        assert answer not in kept and answer in marked, answer
+    # The oracle's runs, beside the six seeds' agreement (the same runs' figures).
+    seeds = readme.table("The paper's comparison at six seeds")
+    del seeds["seed"]
+    oracle_table = readme.table("A weak reward, or a starved search? The oracle diagnostic")
+    assert oracle_table.pop("seed") == list(seeds)
+    discriminator = [float(x) for x in oracle_table["agreement, discriminator's reward"]]
+    oracle = [float(x) for x in oracle_table["agreement, oracle reward"]]
+    assert discriminator == [float(cells[6]) for cells in seeds.values()]
+    oracle_text = " ".join(readme.readme_section(
+        "A weak reward, or a starved search? The oracle diagnostic").split())
+    assert (f"The oracle reaches {sum(oracle) / len(oracle):.2f} on average against AILRS's "
+            f"{sum(discriminator) / len(discriminator):.2f}, and less at two seeds") in oracle_text
+    assert sum(o < d for o, d in zip(oracle, discriminator)) == 2
+    # BC's switches, as the sample printed them.
+    rows = readme.sample_rows()
+    expert, bc = (dict(zip(readme.COLUMNS, rows[k])) for k in ("expert", "bc"))
+    bc_text = readme.readme_section("BC's decision changes")
+    assert (f"BC switches {bc['switches']:.2f} times an episode against the expert's "
+            f"{expert['switches']:.2f}") in " ".join(bc_text.split())
+    # GAIL: the table and its CPU seconds stand in the key of exercise peer-gail; the README
+    # sums up.
+    lines = readme.block_after("The table it printed on stopping", "EXERCISES.md")
+    per_million = {m: [float(x) for x in re.findall(rf"^{m} seed \d: .*\((\d+) CPU s per million\)",
+                                                     "\n".join(lines), flags=re.M)]
+                   for m in ("AILRS", "GAIL")}
+    assert len(per_million["AILRS"]) == len(per_million["GAIL"]) == 2, per_million
+    ratio = max(per_million["GAIL"]) / max(per_million["AILRS"])
+    gail_text = " ".join(readme.readme_section("Against GAIL").split())
+    assert (f"costs it {ratio:.1f} times less CPU ({max(per_million['AILRS']):,.0f} against "
+            f"{max(per_million['GAIL']):,.0f} CPU s a million)") in gail_text
+    spreads = []
+    for line in lines:
+        if line.startswith("| ") and "(" in line and "---" not in line and "env steps" not in line:
+            for cell in line.split(" | ")[1:]:
+                values = [float(v) for v in re.findall(r"(\d\.\d\d) \(", cell)]
+                if len(values) == 2:
+                    spreads.append(abs(values[0] - values[1]))
+    assert f"differ by up to {max(spreads):.2f}" in gail_text

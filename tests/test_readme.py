@@ -1,8 +1,9 @@
 """The README agrees with the code: the departures from the paper, the Algorithm 1 line → code
 table, the sample output's shape, the stated defaults and flags, and the figures it states twice
 (figures from runs of minutes are kept by the command quoted beside them instead). It fits a
-screen before it needs scrolling, and reads whole without the exercise answers it marks as
-EXERCISES.md marks its key."""
+screen before it needs scrolling, and reads whole without the blocks it marks as EXERCISES.md
+marks its key (the results that answer an exercise). A student's copy has this file but not
+those blocks: what they say is checked by the hidden tests/test_exercises.py."""
 
 import ast
 import importlib
@@ -207,7 +208,7 @@ def test_the_sample_output_has_the_shape_of_what_ailrs_prints(tmp_path):
 
 def test_the_figures_that_stand_twice_agree():
     rows = sample_rows()
-    ailrs_row, expert, bc = (dict(zip(COLUMNS, rows[k])) for k in ("ailrs", "expert", "bc"))
+    ailrs_row, expert = (dict(zip(COLUMNS, rows[k])) for k in ("ailrs", "expert"))
     seeds = table("The paper's comparison at six seeds")
     del seeds["seed"]                                    # the header
     seed_0 = dict(zip(("speed", "normalized", "lane_change_reward", "overtakes", "collisions",
@@ -222,42 +223,8 @@ def test_the_figures_that_stand_twice_agree():
     assert max(abs(float(c[0]) - expert["speed"]) for c in seeds.values()) <= 0.015 * expert["speed"]
     assert max(abs(float(c[3]) - expert["overtakes"]) for c in seeds.values()) <= 0.12 * expert["overtakes"]
     assert all(float(cells[4]) == 0 for cells in seeds.values())
-    # The oracle's runs, beside the six seeds' agreement (the same runs' figures).
-    oracle_table = table("A weak reward, or a starved search? The oracle diagnostic")
-    assert oracle_table.pop("seed") == list(seeds)
-    discriminator = [float(x) for x in oracle_table["agreement, discriminator's reward"]]
-    oracle = [float(x) for x in oracle_table["agreement, oracle reward"]]
-    assert discriminator == [float(cells[6]) for cells in seeds.values()]
-    oracle_text = " ".join(readme_section(
-        "A weak reward, or a starved search? The oracle diagnostic").split())
-    assert (f"The oracle reaches {sum(oracle) / len(oracle):.2f} on average against AILRS's "
-            f"{sum(discriminator) / len(discriminator):.2f}, and less at two seeds") in oracle_text
-    assert sum(o < d for o, d in zip(oracle, discriminator)) == 2
-    # BC's switches, as the sample printed them.
-    bc_text = readme_section("BC's decision changes")
-    assert (f"BC switches {bc['switches']:.2f} times an episode against the expert's "
-            f"{expert['switches']:.2f}") in " ".join(bc_text.split())
-
-
-def test_the_gail_summary_agrees_with_its_table():
-    # The table and its CPU seconds stand in the key of exercise peer-gail; the README sums up.
-    lines = block_after("The table it printed on stopping", "EXERCISES.md")
-    per_million = {m: [float(x) for x in re.findall(rf"^{m} seed \d: .*\((\d+) CPU s per million\)",
-                                                     "\n".join(lines), flags=re.M)]
-                   for m in ("AILRS", "GAIL")}
-    assert len(per_million["AILRS"]) == len(per_million["GAIL"]) == 2, per_million
-    ratio = max(per_million["GAIL"]) / max(per_million["AILRS"])
-    text = " ".join(readme_section("Against GAIL").split())
-    assert (f"costs it {ratio:.1f} times less CPU ({max(per_million['AILRS']):,.0f} against "
-            f"{max(per_million['GAIL']):,.0f} CPU s a million)") in text
-    spreads = []
-    for line in lines:
-        if line.startswith("| ") and "(" in line and "---" not in line and "env steps" not in line:
-            for cell in line.split(" | ")[1:]:
-                values = [float(v) for v in re.findall(r"(\d\.\d\d) \(", cell)]
-                if len(values) == 2:
-                    spreads.append(abs(values[0] - values[1]))
-    assert f"differ by up to {max(spreads):.2f}" in text
+    # (What the README's key blocks say of these runs, the oracle's and GAIL's, a student's
+    # copy does not have: the hidden tests/test_exercises.py checks it.)
 
 
 def test_the_stated_defaults_and_flags_are_the_code_s():
@@ -294,15 +261,25 @@ def test_no_issue_numbers_or_commit_hashes():
 
 
 
-def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_310_lines():
-    lines = readme().splitlines()
-    assert len(lines) <= MAX_LINES, f"README.md has {len(lines)} lines; at most {MAX_LINES}"
-    screen = lines[:SCREEN]
+def first_table():
+    """{policy: [cells]} of the comparison on the README's first screen."""
+    screen = readme().splitlines()[:SCREEN]
     assert "python ailrs.py --iters 200" in "\n".join(screen)
     rows = markdown_rows(screen)
     assert rows and rows[0][1:] == list(FIRST_TABLE), rows
     body = {cells[0].lower(): cells[1:] for cells in rows[1:]}
     assert sorted(body) == ["ailrs", "bc", "expert"], rows
+    return body
+
+
+def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_310_lines():
+    lines = readme().splitlines()
+    assert len(lines) <= MAX_LINES, f"README.md has {len(lines)} lines; at most {MAX_LINES}"
+    first_table()
+
+
+def test_the_first_screens_comparison_is_the_sample_runs():
+    body = first_table()
     # each cell is the sample run's, as ailrs.py printed it
     printed = {line.split()[0]: sample_cells(line) for line in block_after(SAMPLE_RUN)
                if line.split()[:1] in (["expert"], ["ailrs"], ["bc"])}
@@ -311,21 +288,18 @@ def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_310_lines(
 
 
 def test_the_answers_to_exercises_are_marked_and_the_rest_reads_whole():
+    # (Which answers the key blocks hold, the hidden tests/test_exercises.py checks: a student's
+    # copy has this file.) Without them: the blocks well formed, every heading, the commands,
+    # the comparison, each question's pointer, and no heading of three #s left without text.
     text = readme()
     student = without_key(text)
     kept = " ".join("\n".join(student).split())
-    marked = " ".join(line for line in text.splitlines() if line not in student)
-    # the answers: the oracle's runs and conclusion, DAgger's ceiling, BC's switches against
-    # the expert's, only alpha/nu mattering, the mean's effect on a crash, the GAIL comparison
-    for answer in ("agreement, oracle reward", "stops AILRS short", "about 0.86", "BC switches",
-                   "only the ratio α/ν matters", "crashing early", "7.6 times less CPU"):
-        assert answer not in kept and answer in " ".join(marked.split()), answer
-    # without them: every heading, the commands, the comparison, each question's pointer, and
-    # no heading of three #s left without text
     headings = [line for line in text.splitlines() if line.startswith("#")]
     assert [line for line in student if line.startswith("#")] == headings
     for needed in ("python ailrs.py --iters 200", "| BC |", "`--reward oracle` replaces",
-                   "exercise `peer-gail`", "(`bc-flips`)", "exercise `rollout-reward`"):
+                   "exercise `peer-gail`", "(`bc-flips`)", "exercise `rollout-reward`",
+                   "`python ailrs.py --iters 200 --seed S`", "exercise `bc-flips` asks",
+                   "`python ailrs.py --iters 200 --out /tmp/r1` prints"):
         assert needed in kept, needed
     for section in re.split(r"^### .*$", "\n".join(student), flags=re.M)[1:]:
         assert re.sub(r"^#.*$", "", section, flags=re.M).strip(), section
