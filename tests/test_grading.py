@@ -34,10 +34,11 @@ def fresh_rng(check):
     return np.random.default_rng([seed, zlib.crc32(check.encode())]), seed
 
 
-def assert_matches(got, want, what):
+def assert_matches(got, want, what, atol=0.0):
     """The graded value `got` (an array, a number, or a list of them) is the reference's `want`:
     same shape, same kind of number (integers for integers, floats for floats), finite wherever
-    `want` is, and within TOLERANCE of want's largest magnitude (integers and booleans: equal)."""
+    `want` is, and within TOLERANCE of want's largest magnitude, plus `atol` where the reference
+    has an error of its own (a central difference's rounding); integers and booleans: equal."""
     want, got = np.asarray(want), np.asarray(got)
     assert got.shape == want.shape, f"{what}: shape {got.shape}, the reference's is {want.shape}"
     kinds = {"f": "f", "i": "iu", "u": "iu", "b": "b"}[want.dtype.kind]
@@ -49,7 +50,7 @@ def assert_matches(got, want, what):
     assert np.isfinite(got[finite]).all(), f"{what}: not finite where the reference is"
     scale = max(float(np.max(np.abs(want[finite]), initial=0.0)), 1e-12)
     error = float(np.max(np.abs(got[finite] - want[finite]), initial=0.0))
-    assert error <= TOLERANCE * scale, \
+    assert error <= TOLERANCE * scale + atol, \
         f"{what}: off by {error:.3g}, {error / scale:.3g} of the reference's scale {scale:.3g}"
 
 
@@ -94,10 +95,13 @@ def scan_by_nearest(space, n_rays, max_range, radius, position, heading, exclude
 def test_lidar_scan_in_fresh_highway_scenes_where_the_first_hit_is_not_the_nearest():
     # The real highway's space (made by `exercises.scene`, the same in the sandbox), lidars of
     # fresh sizes, ranges and radii, from the ego at a fresh heading; the scenes have rays whose
-    # first hit in segment_query's list is not the nearest (the rails come first).
+    # first hit in segment_query's list is not the nearest (the rails come first): five scenes,
+    # and more (up to 20) until three rays tell the two apart.
     rng, seed = fresh_rng("lidar-scan")
     first_not_nearest = 0
-    for case in range(5):
+    for case in range(20):
+        if case >= 5 and first_not_nearest >= 3:
+            break
         config = {"lanes": int(rng.integers(2, 6)), "vehicles": int(rng.integers(6, 25))}
         env, space = exercises.scene(config, int(rng.integers(2**31)),
                                      rng.integers(0, 5, int(rng.integers(0, 25))))
@@ -117,7 +121,7 @@ def test_lidar_scan_in_fresh_highway_scenes_where_the_first_hit_is_not_the_neare
                    position[1] + max_range * math.sin(angle))
             hits = space.segment_query(position, end, radius, ray_filter)
             first_not_nearest += bool(hits) and hits[0].alpha > min(h.alpha for h in hits)
-    assert first_not_nearest > 0, f"seed {seed}: no ray tells the first hit from the nearest"
+    assert first_not_nearest >= 3, f"seed {seed}: too few rays tell the first hit from the nearest"
 
 
 # ------------------------------------------------------------------------------ ars-update ---
@@ -199,8 +203,12 @@ def least_squares_by_hand(z_exp, z_pol):
             + 0.5 * sum(sigmoid(z) ** 2 for z in z_pol) / len(z_pol))
 
 
+FD_ERROR = 1e-9   # a central difference's own rounding: about 1e-16 |L| / h, |L| < 10
+
+
 def central_difference(f, x, h=1e-6):
-    """df/dx of a function of an array, entry by entry, by central differences."""
+    """df/dx of a function of an array, entry by entry, by central differences (within
+    FD_ERROR of the derivative)."""
     out = np.zeros_like(x)
     for j in np.ndindex(x.shape):
         up, down = x.copy(), x.copy()
@@ -222,9 +230,9 @@ def test_least_squares_loss_against_a_plain_reference():
         what = f"seed {seed}, case {case}"
         assert_matches(loss, least_squares_by_hand(z_exp, z_pol), f"{what}: loss")
         assert_matches(g_exp, central_difference(lambda z: least_squares_by_hand(z, z_pol), z_exp),
-                       f"{what}: dL/dz of the expert's logits")
+                       f"{what}: dL/dz of the expert's logits", FD_ERROR)
         assert_matches(g_pol, central_difference(lambda z: least_squares_by_hand(z_exp, z), z_pol),
-                       f"{what}: dL/dz of the policy's logits")
+                       f"{what}: dL/dz of the policy's logits", FD_ERROR)
 
 
 def test_discriminator_loss_and_gradient_with_the_penalty_on_the_weights_alone():
@@ -248,9 +256,9 @@ def test_discriminator_loss_and_gradient_with_the_penalty_on_the_weights_alone()
         what = f"seed {seed}, case {case}"
         assert_matches(loss, loss_of(weights, bias), f"{what}: loss")
         assert_matches(grad_w, central_difference(lambda w: loss_of(w, bias), weights),
-                       f"{what}: dL/dw")
+                       f"{what}: dL/dw", FD_ERROR)
         assert_matches(grad_c, central_difference(lambda c: loss_of(weights, c), bias),
-                       f"{what}: dL/dc")
+                       f"{what}: dL/dc", FD_ERROR)
 
 
 # ---------------------------------------------------------------------------------- dagger ---
