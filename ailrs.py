@@ -79,11 +79,11 @@ class Config:
                            "depend on it.", (int, 0, 256))
     demo_episodes: int = setting(20, "Expert episodes recorded as demonstrations (env seeds "
                                  "2**31 + i).", (int, 1, 10**4))
-    eval_episodes: int = setting(20, "Held-out evaluation episodes per policy (env seeds 2**31 + "
-                                 "10**6 + i).", (int, 1, 10**4))
+    eval_episodes: int = setting(250, "Held-out evaluation episodes per policy, the same for "
+                                 "every policy (env seeds 2**31 + 10**6 + i).", (int, 1, 10**4))
     eval_every: int = setting(20, "Evaluate θ_t (no noise) every this many iterations for the "
                               "learning curve; 0: never.", (int, 0, 10**6))
-    curve_episodes: int = setting(10, "Held-out episodes of each learning-curve point (env seeds "
+    curve_episodes: int = setting(50, "Held-out episodes of each learning-curve point (env seeds "
                                   "2**31 + 2·10**6 + i).", (int, 1, 1000))
     bc_steps: int = setting(2000, "Gradient steps of the behaviour-cloning fit.", (int, 0, 10**6))
     n_rays: int = setting(16, "LIDAR rays of the highway (the paper's simulator: 360; the "
@@ -1167,12 +1167,13 @@ def bc_accuracy(theta, mu, sigma, observations, actions):
 RESULT_METRICS = ("speed", "lane_changes", "lane_changes_normalized", "lane_change_reward",
                   "overtakes", "collisions_per_100", "return", "agreement", "action_switches")
 
-
 def evaluate(env, policy, expert, episodes, seed_base=EVAL_SEED_BASE):
     """Per-episode metrics of `policy` (a LinearPolicy, an Expert, any stateless obs → action)
     on held-out episodes (env seeds seed_base + i, in batches of BATCH_EPISODES_MAX): those of
     `expert.episode_metrics`, plus agreement (the share of the policy's own states where the
-    expert would have acted alike) and action_switches (steps whose action is not the last's)."""
+    expert would have acted alike) and action_switches (steps whose action is not the last's).
+    Episode i's seed does not depend on the policy: policies so evaluated are compared episode
+    by episode (`paired_interval`)."""
     from expert import run_episodes
     rows = []
     for start in range(0, episodes, BATCH_EPISODES_MAX):
@@ -1185,43 +1186,162 @@ def evaluate(env, policy, expert, episodes, seed_base=EVAL_SEED_BASE):
     return {k: np.array([r[k] for r in rows], dtype=np.float64) for k in rows[0]}
 
 
+# Student's t distribution's 97.5 % quantile by degrees of freedom, as statistics tables print
+# it (df 1-30, 40, 60, 120, and the normal's 1.96 at infinity). Between rows `t_975`
+# interpolates linearly in 1 / df, the tables' own rule: within 0.001 of the exact quantile.
+T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+         9: 2.262, 10: 2.228, 11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120,
+         17: 2.110, 18: 2.101, 19: 2.093, 20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064,
+         25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048, 29: 2.045, 30: 2.042, 40: 2.021, 60: 2.000,
+         120: 1.980, float("inf"): 1.960}
+
+
+def t_975(df):
+    """Student's t 97.5 % quantile on df >= 1 degrees of freedom, from the table T_975."""
+    inverse = [1.0 / d for d in T_975]                      # 1, 1/2, ..., 1/120, 0: decreasing
+    return float(np.interp(1.0 / df, inverse[::-1], list(T_975.values())[::-1]))
+
+
+def interval(values):
+    """(mean, low, high): the mean of `values` (one number an episode, or a seed) and its 95 %
+    confidence interval, the one way every reported figure gets its uncertainty. The normal
+    approximation with Student's t: mean ± t_975(n - 1) s / sqrt(n), s the standard deviation
+    with n - 1 in its denominator. Closed form: no resampling, no random draw. t rather than
+    the normal's 1.96 keeps it right for a few seeds (6 seeds: 2.571; 250 episodes: 1.970).
+    It may reach past a metric's range (a rate near 0), and it is a single point where every
+    value is equal (the expert's agreement). One value has no interval: (mean, nan, nan)."""
+    values = np.asarray(values, dtype=np.float64).ravel()
+    if values.size == 0:
+        raise ValueError("interval: no values")
+    mean = float(np.mean(values))
+    if values.size < 2:
+        return mean, float("nan"), float("nan")
+    half = t_975(values.size - 1) * float(np.std(values, ddof=1)) / float(np.sqrt(values.size))
+    return mean, mean - half, mean + half
+
+
+def paired_interval(values, reference):
+    """`interval` of the per-episode differences values - reference: a comparison on the same
+    episodes. `evaluate` runs every policy on the same env seeds, seed_base + i, so episode i of
+    a policy and of the expert start from the same highway, and the pairing takes out the spread
+    that the episodes' traffic gives both."""
+    values, reference = (np.asarray(v, dtype=np.float64) for v in (values, reference))
+    if values.shape != reference.shape:
+        raise ValueError(f"paired_interval: {values.shape} values against {reference.shape}")
+    return interval(values - reference)
+
+
+# The paper's two claims on AILRS (and BC) against the expert: a difference policy - expert on
+# the same episodes, its metric, and the sign the claim gives it (+1: the policy's is larger).
+CLAIMS = (("more lane changes than the expert", "lane_changes", +1),
+          ("a smaller (more negative) lane-change reward than the expert's",
+           "lane_change_reward", -1))
+
+
+def verdict(low, high, sign):
+    """A claim that a difference has the sign `sign` (+1 above 0, -1 below), read from its 95 %
+    interval [low, high]: "supported" if the whole interval is on the claim's side of 0,
+    "contradicted" if it is all on the other side, "undecided" if it holds 0 (or is nan)."""
+    near, far = sorted((sign * low, sign * high))
+    if near > 0:
+        return "supported"
+    if far < 0:
+        return "contradicted"
+    return "undecided"
+
+
+def figure_of(mean, low, high, **more):
+    """A figure as results.json holds it: {"mean", ..., "ci95": [low, high]}, ci95 None where
+    there is no interval (one value: `interval`'s nan; JSON holds no nan)."""
+    return dict(mean=mean, **more, ci95=None if np.isnan(low) else [low, high])
+
+
 def summarize_results(per_policy):
-    """{policy: {metric: {"mean", "std"}}}, lane changes also normalised by the expert's mean
-    (None where the expert made none: null in results.json, "n/a" in the table)."""
-    expert_lane_changes = float(np.mean(per_policy["expert"]["lane_changes"]))
+    """{policy: {metric: {"mean", "std", "ci95": [low, high]}}} of `evaluate`'s per-episode
+    metrics: std over the episodes, ci95 the mean's 95 % `interval`; lane changes normalised by
+    the expert's too (`normalized_lane_changes`)."""
+    expert_lane_changes = per_policy["expert"]["lane_changes"]
     out = {}
     for name, m in per_policy.items():
-        values = dict(m, collisions_per_100=100.0 * m["collision"],
-                      lane_changes_normalized=(m["lane_changes"] / expert_lane_changes
-                                               if expert_lane_changes > 0 else None))
-        out[name] = {k: {"mean": None, "std": None} if values[k] is None else
-                     {"mean": float(np.mean(values[k])), "std": float(np.std(values[k]))}
+        values = dict(m, collisions_per_100=100.0 * m["collision"])
+        out[name] = {k: normalized_lane_changes(m["lane_changes"], expert_lane_changes)
+                     if k == "lane_changes_normalized" else
+                     figure_of(*interval(values[k]), std=float(np.std(values[k])))
                      for k in RESULT_METRICS}
     return out
+
+
+def normalized_lane_changes(lane_changes, expert_lane_changes):
+    """A policy's lane changes over the expert's mean, episode by episode on the same episodes:
+    the ratio of the means, None where the expert made none (null in results.json, "n/a" in the
+    table). Its interval is the paired difference's (`paired_interval`) over the expert's mean,
+    plus 1: the expert's mean is the unit, not a second uncertain figure, so the expert's own
+    is [1, 1] and a policy's excludes 1 exactly where claim 1 (CLAIMS) is decided."""
+    unit = float(np.mean(expert_lane_changes))
+    if unit == 0:
+        return {"mean": None, "std": None, "ci95": None}
+    difference = paired_interval(lane_changes, expert_lane_changes)
+    return figure_of(*(1.0 + d / unit for d in difference), std=float(np.std(lane_changes)) / unit)
+
+
+def judge_claims(per_policy):
+    """Each of CLAIMS for every policy but the expert: [{"claim", "metric", policy: {"mean",
+    "ci95", "verdict"}}], the mean and interval of the paired per-episode difference policy -
+    expert (`paired_interval`) and the claim's `verdict` from it."""
+    judged = []
+    for claim, metric, sign in CLAIMS:
+        entry = {"claim": claim, "metric": metric}
+        for name in per_policy:
+            if name != "expert":
+                mean, low, high = paired_interval(per_policy[name][metric],
+                                                  per_policy["expert"][metric])
+                entry[name] = figure_of(mean, low, high, verdict=verdict(low, high, sign))
+        judged.append(entry)
+    return judged
 
 
 FIGURES = (("lane_changes_normalized", "Normalized number of lane changes (paper Fig. 2)"),
            ("lane_change_reward", "Rewards of lane changes (paper Fig. 3)"))
 
 
+def format_interval(figure, signed=False):
+    """"mean [low, high]" of a results.json figure ("n/a" without a mean, "mean [n/a]" without
+    an interval); signed: with a sign, for a difference."""
+    if figure["mean"] is None:
+        return "n/a"
+    number = "{:+.2f}" if signed else "{:.2f}"
+    bounds = "n/a" if figure["ci95"] is None else ", ".join(map(number.format, figure["ci95"]))
+    return f"{number.format(figure['mean'])} [{bounds}]"
+
+
+def format_claims(claims):
+    """One line a claim: each policy's verdict, and the paired difference it is read from."""
+    return [f"claim {i}, {c['claim']}: " + ", ".join(
+        f"{name} {c[name]['verdict']} ({format_interval(c[name], signed=True)})"
+        for name in c if name not in ("claim", "metric")) for i, c in enumerate(claims, 1)]
+
+
 def format_results(results):
-    """The comparison as a text table and text bar charts of the paper's two figures."""
+    """results.json's comparison as text: a table of each metric's mean [95 % interval] per
+    policy, the paper's two claims judged, and text bar charts of the paper's two figures."""
     labels = ("speed km/h", "lane changes", "lane ch. / expert", "lane-ch. reward", "overtakes",
               "collisions/100", "env return", "agreement", "action switches")
-    lines = [f"{'':8s}" + "".join(f"{label:>19s}" for label in labels)]
-    for name, r in results.items():
-        lines.append(f"{name:8s}" + "".join(
-            f"{'n/a':>11s}{'':8s}" if r[k]["mean"] is None else
-            f"{r[k]['mean']:>11.2f} ± {r[k]['std']:<5.2f}" for k in RESULT_METRICS))
+    policies, width = results["policies"], 22
+    lines = [f"{'':8s}" + "".join(f"{label:>{width}s}" for label in labels)]
+    for name, r in policies.items():
+        lines.append(f"{name:8s}" + "".join(f"{format_interval(r[k]):>{width}s}"
+                                            for k in RESULT_METRICS))
+    lines += ["", f"The paper's claims, from the paired difference policy - expert on the same "
+              f"{results['eval_episodes']} episodes, mean [95 % interval]:",
+              *format_claims(results["claims"])]
     for key, title in FIGURES:
         lines += ["", title]
-        means = [r[key]["mean"] for r in results.values() if r[key]["mean"] is not None]
+        means = [r[key]["mean"] for r in policies.values() if r[key]["mean"] is not None]
         top = max(map(abs, means), default=0.0) or 1.0
-        for name, r in results.items():
+        for name, r in policies.items():
             value = r[key]["mean"]
             bar = "" if value is None else "#" * int(round(30 * abs(value) / top))
-            shown = "n/a" if value is None else f"{value:.2f}"
-            lines.append(f"  {name:7s} {bar:30s} {shown:>7s}")
+            lines.append(f"  {name:7s} {bar:30s} {format_interval(r[key]):>20s}")
     return "\n".join(lines)
 
 
@@ -1244,9 +1364,10 @@ def plot_results(results, history, folder, curve=()):
 
     for (key, title), name in zip(FIGURES, ("lane_changes.png", "lane_change_reward.png")):
         fig, ax = plt.subplots(figsize=(4, 3))
-        mean, std = (np.array([results[n][key][s] for n in names], dtype=float)   # None: nan
-                     for s in ("mean", "std"))
-        ax.bar(names, mean, yerr=std, capsize=4)
+        mean = np.array([results[n][key]["mean"] for n in names], dtype=float)   # None: nan
+        low, high = np.array([results[n][key]["ci95"] or [np.nan] * 2 for n in names],
+                             dtype=float).T
+        ax.bar(names, mean, yerr=[mean - low, high - mean], capsize=4)   # the 95 % interval
         ax.set_title(title.split(" (")[0])
         save(fig, name)
     if history:
@@ -1259,6 +1380,9 @@ def plot_results(results, history, folder, curve=()):
                      label="perturbed rollouts")
         axes[2].plot(at, [p["eval_speed"] for p in curve], "o-", label="θ_t, held out")
         axes[3].plot(at, [p["eval_agreement"] for p in curve], "o-")
+        axes[3].fill_between(at, *(np.array([p[k] for p in curve], dtype=float)    # None: nan
+                                   for k in ("eval_agreement_low", "eval_agreement_high")),
+                             alpha=0.3, label="95 % interval")
         for ax, title in zip(axes, ("mean discriminator return", "mean D", "speed km/h",
                                     "θ_t's agreement with the expert")):
             ax.set_title(title)
@@ -1270,34 +1394,43 @@ def plot_results(results, history, folder, curve=()):
 
 
 def learning_curve_point(env, policy, expert, config):
-    """theta_t's agreement, speed, lane changes and collisions per 100 on the learning curve's
-    held-out episodes. Measurement only: nothing in training reads it."""
+    """theta_t's agreement with its 95 % `interval` (None for one episode: the checkpoint's
+    JSON holds no nan), speed, lane changes and collisions per 100 on the learning curve's
+    config.curve_episodes held-out episodes. Measurement only: nothing in training reads it."""
     m = evaluate(env, policy, expert, config.curve_episodes, CURVE_SEED_BASE)
-    return {"eval_agreement": float(np.mean(m["agreement"])),
+    agreement, low, high = interval(m["agreement"])
+    return {"eval_agreement": agreement,
+            "eval_agreement_low": None if np.isnan(low) else low,
+            "eval_agreement_high": None if np.isnan(high) else high,
             "eval_speed": float(np.mean(m["speed"])),
             "eval_lane_changes": float(np.mean(m["lane_changes"])),
-            "eval_collisions": 100.0 * float(np.mean(m["collision"]))}
+            "eval_collisions": 100.0 * float(np.mean(m["collision"])),
+            "curve_episodes": config.curve_episodes}
 
 
 def read_curve(history):
-    """The learning curve's points [{iteration, eval_agreement, ...}] in a history."""
-    return [{"iteration": record["iteration"] + 1, **{k: record[k] for k in CURVE_COLUMNS}}
+    """The learning curve's points [{iteration, eval_agreement, ...}] in a history (None for a
+    column a record lacks: a checkpoint written before the column was)."""
+    return [{"iteration": record["iteration"] + 1, **{k: record.get(k) for k in CURVE_COLUMNS}}
             for record in history if "eval_agreement" in record]
 
 
 # One row an iteration. speed, lane_changes and collision are means over that iteration's 2N
 # perturbed training rollouts; the eval_ columns are theta_t's own (no noise) on the learning
-# curve's held-out episodes, every Config.eval_every iterations (empty in between).
+# curve's curve_episodes held-out episodes, every Config.eval_every iterations (empty in
+# between): eval_agreement_low and _high bound its 95 % interval (`interval`).
 PROGRESS_COLUMNS = ("iteration", "d_expert", "d_policy", "reward_mean", "reward_max",
                     "disc_loss", "sigma_r", "episode_length_mean", "env_return_mean", "speed",
                     "lane_changes", "collision", "theta_norm", "seconds", "eval_agreement",
-                    "eval_speed", "eval_lane_changes", "eval_collisions")
-CURVE_COLUMNS = PROGRESS_COLUMNS[-4:]
+                    "eval_agreement_low", "eval_agreement_high", "eval_speed",
+                    "eval_lane_changes", "eval_collisions", "curve_episodes")
+CURVE_COLUMNS = PROGRESS_COLUMNS[PROGRESS_COLUMNS.index("eval_agreement"):]
 
 
 def _progress_text(history):
     """progress.csv's whole text for a history (rewritten each iteration, from the checkpoint's)."""
-    rows = [[record.get(k, record["info_mean"].get(k, "")) for k in PROGRESS_COLUMNS]
+    rows = [["" if v is None else v for v in
+             (record.get(k, record["info_mean"].get(k, "")) for k in PROGRESS_COLUMNS)]
             for record in history]
     return "".join(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n"
                    for row in [PROGRESS_COLUMNS, *rows])
@@ -1314,9 +1447,12 @@ def _progress_line(record, iters, elapsed, first):
             f"lane changes {info.get('lane_changes', float('nan')):4.1f}  "
             f"collisions {100 * info.get('collision', float('nan')):3.0f}%  "
             f"{elapsed:6.1f} s  ETA {eta:5.0f} s")
-    if "eval_agreement" in record:
-        line += (f"  | θ_t: agreement {record['eval_agreement']:.2f}  speed "
-                 f"{record['eval_speed']:.1f}  lane changes {record['eval_lane_changes']:.1f}")
+    if "eval_agreement" in record:   # a learning-curve point (`learning_curve_point`)
+        low, high = record["eval_agreement_low"], record["eval_agreement_high"]
+        agreement = dict(mean=record["eval_agreement"], ci95=None if low is None else [low, high])
+        line += (f"  | θ_t on {record['curve_episodes']} episodes: agreement "
+                 f"{format_interval(agreement)}  speed {record['eval_speed']:.1f}  lane changes "
+                 f"{record['eval_lane_changes']:.1f}")
     return line
 
 
@@ -1490,16 +1626,18 @@ def run_evaluation(folder, state):
     bc_policy = LinearPolicy(*fit_bc(observations, actions, env.action_space.n,
                                      steps=config.bc_steps))
     started = time.perf_counter()
+    # Every policy on the same episodes (env seeds EVAL_SEED_BASE + i): the claims are paired.
     per_policy = {name: evaluate(env, policy, expert, config.eval_episodes) for name, policy in
                   (("expert", expert), ("ailrs", state.policy()), ("bc", bc_policy))}
     results = {"iteration": state.iteration, "iters": config.iters,
-               "finished": state.iteration >= config.iters,
-               "eval_episodes": config.eval_episodes, "policies": summarize_results(per_policy)}
-    print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy "
-          f"({time.perf_counter() - started:.1f} s), mean ± std over episodes; AILRS's θ "
-          f"after {state.iteration} of {config.iters} iterations"
+               "finished": state.iteration >= config.iters, "seed": config.seed,
+               "eval_episodes": config.eval_episodes, "policies": summarize_results(per_policy),
+               "claims": judge_claims(per_policy)}
+    print(f"\nevaluation: {config.eval_episodes} held-out episodes per policy, the same for "
+          f"each ({time.perf_counter() - started:.1f} s), mean [95 % interval] over the "
+          f"episodes; AILRS's θ after {state.iteration} of {config.iters} iterations"
           + ("" if results["finished"] else " (training did not finish)") + "\n")
-    print(format_results(results["policies"]))
+    print(format_results(results))
     _write(folder, "results.json", json.dumps(results, indent=2) + "\n")
     figures = plot_results(results["policies"], state.history, folder, read_curve(state.history))
     print(f"\nwrote {os.path.join(folder, 'results.json')}"

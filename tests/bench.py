@@ -562,6 +562,75 @@ def gymnasium_speeds(steps, sizes=(8, 32)):
         print(f"{name:55s} {'':>11s} {speed:14.0f}")
 
 
+# --seeds-table: AILRS's columns of the README's six-seed table, in its order.
+SEEDS_TABLE = (("speed", "speed km/h"), ("lane_changes_normalized", "lane changes / expert"),
+               ("lane_change_reward", "lane-change reward"), ("overtakes", "overtakes"),
+               ("collisions_per_100", "collisions/100"), ("action_switches", "action switches"),
+               ("agreement", "agreement"))
+
+
+def read_results(folder):
+    """A run folder's results.json, with its intervals; else a ValueError of one line."""
+    import json
+
+    path = Path(folder) / "results.json"
+    try:
+        results = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise ValueError(f"{path}: not a readable results.json ({error})") from None
+    if not (isinstance(results, dict) and "claims" in results and "seed" in results and
+            "ci95" in results.get("policies", {}).get("ailrs", {}).get("agreement", {})):
+        raise ValueError(f"{path} has no intervals (written before they were); evaluate the run "
+                         f"again: python ailrs.py --eval {folder}")
+    return results
+
+
+def seeds_table(folders):
+    """Markdown tables of the runs in `folders` (`python ailrs.py --seed S --out DIR` each):
+    AILRS's figures per seed, mean [95 % interval] over that run's held-out episodes; each claim's
+    verdict per seed and policy, from the paired difference on the episodes; and across the seeds
+    the mean of the seeds' means with its 95 % interval over them (`ailrs.interval`, t on
+    seeds - 1 degrees of freedom), and each claim judged by the seeds' mean differences (but
+    where they are all equal: BC's fit does not depend on the seed)."""
+    import ailrs
+
+    runs = [read_results(folder) for folder in folders]
+    across = f"mean of {len(runs)} seeds"
+    lines = ["| seed | episodes | " + " | ".join(label for _, label in SEEDS_TABLE) + " |",
+             "| --- " * (len(SEEDS_TABLE) + 2) + "|"]
+    for r in runs:
+        cells = [ailrs.format_interval(r["policies"]["ailrs"][k]) for k, _ in SEEDS_TABLE]
+        lines.append(f"| {r['seed']} | {r['eval_episodes']} | " + " | ".join(cells) + " |")
+    means = [[r["policies"]["ailrs"][k]["mean"] for r in runs] for k, _ in SEEDS_TABLE]
+    lines.append(f"| {across} | | " + " | ".join(
+        "n/a" if None in m else ailrs.format_interval(ailrs.figure_of(*ailrs.interval(m)))
+        for m in means) + " |")
+    names = [name for name in runs[0]["claims"][0] if name not in ("claim", "metric")]
+    columns = [(i, claim, name) for i, claim in enumerate(ailrs.CLAIMS) for name in names]
+    lines += ["", "Claims: " + "; ".join(f"claim {i + 1}, {text}" for i, (text, _, _) in
+                                          enumerate(ailrs.CLAIMS)) + ". Verdict from the paired "
+              "difference policy - expert, mean [95 % interval]:", "",
+              "| seed | " + " | ".join(f"claim {i + 1}, {name}" for i, _, name in columns) + " |",
+              "| --- " * (len(columns) + 1) + "|"]
+    for r in runs:
+        lines.append(f"| {r['seed']} | " + " | ".join(
+            f"{r['claims'][i][name]['verdict']} "
+            f"{ailrs.format_interval(r['claims'][i][name], signed=True)}"
+            for i, _, name in columns) + " |")
+    cells = []
+    for i, (_, _, sign), name in columns:
+        differences = [r["claims"][i][name]["mean"] for r in runs]
+        mean, low, high = ailrs.interval(differences)
+        cells.append("the same at every seed" if len(set(differences)) == 1 else   # BC's
+                     f"{ailrs.verdict(low, high, sign)} "
+                     f"{ailrs.format_interval(ailrs.figure_of(mean, low, high), signed=True)}")
+    lines += [f"| {across} | " + " | ".join(cells) + " |", "",
+              f"The rows \"{across}\": the seeds' means, their mean and its 95 % interval over "
+              "the seeds; all seeds run on the same held-out episodes, so it is the training "
+              "seed's spread, and a seed's own row has the episodes'."]
+    return "\n".join(lines)
+
+
 def _line_reader(stream):
     """A queue of a text stream's lines (without newline), filled by a daemon thread."""
     import queue
@@ -601,7 +670,16 @@ def main(argv=None):
     parser.add_argument("--pool-child", choices=("ours", "stdlib"), help=argparse.SUPPRESS)
     parser.add_argument("--gymnasium", action="store_true",
                         help="ailrs/Highway-v0's vector env against SyncVectorEnv (needs gymnasium)")
+    parser.add_argument("--seeds-table", nargs="+", metavar="DIR",
+                        help="the six-seed table from these run folders' results.json: per seed "
+                             "and across seeds, with 95 %% intervals and the claims' verdicts")
     args = parser.parse_args(argv)
+    if args.seeds_table:
+        try:
+            print(seeds_table(args.seeds_table))
+        except ValueError as error:
+            parser.exit(2, f"tests/bench.py: {error}\n")
+        return 0
     if args.signals_child:
         _signals_child(args.signals_child)
     if args.pool_child:
