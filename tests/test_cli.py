@@ -57,14 +57,28 @@ def test_run_folder_and_results(tiny_run):
     for name in policies:
         assert set(policies[name]) == set(ailrs.RESULT_METRICS)
         for key, metric in policies[name].items():
-            assert set(metric) == {"mean", "std"}
+            assert list(metric) == ["mean", "std", "ci95"]     # the interval next to the mean
             if key == "lane_changes_normalized" and not expert_changed_lanes:
-                assert metric == {"mean": None, "std": None}    # no denominator: n/a
+                assert metric == {"mean": None, "std": None, "ci95": None}   # no denominator
             else:
-                assert np.isfinite(metric["mean"])
-    assert policies["expert"]["agreement"]["mean"] == 1.0
+                low, high = metric["ci95"]
+                assert np.isfinite(metric["mean"]) and low <= metric["mean"] <= high
+    assert policies["expert"]["agreement"] == {"mean": 1.0, "std": 0.0, "ci95": [1.0, 1.0]}
+    assert results["eval_episodes"] == 2 and results["seed"] == 0
+    assert [c["metric"] for c in results["claims"]] == ["lane_changes", "lane_change_reward"]
+    for claim in results["claims"]:
+        for name in ("ailrs", "bc"):
+            assert claim[name]["verdict"] in ("supported", "contradicted", "undecided")
+            assert claim[name]["ci95"][0] <= claim[name]["mean"] <= claim[name]["ci95"][1]
+    assert "2 held-out episodes per policy, the same for each" in stdout
+    assert "mean [95 % interval]" in stdout and "claim 1, more lane changes" in stdout
     lines = (folder / "progress.csv").read_text().splitlines()
     assert lines[0].startswith("iteration,") and len(lines) == 4
+    # theta_3's learning-curve point: its interval and its episodes, in the file and the line
+    last = dict(zip(lines[0].split(","), lines[-1].split(",")))
+    assert float(last["eval_agreement_low"]) <= float(last["eval_agreement"]) <= \
+        float(last["eval_agreement_high"]) and last["curve_episodes"] == "50"
+    assert "θ_t on 50 episodes: agreement" in stdout
     config = json.loads((folder / "config.json").read_text())
     assert config["iters"] == 3 and config["n_directions"] == 2
 
@@ -79,7 +93,24 @@ def test_lane_changes_are_normalised_by_the_experts():
     assert results["ailrs"]["lane_changes_normalized"]["mean"] == pytest.approx(1.0)
     assert results["ailrs"]["lane_changes_normalized"]["std"] == pytest.approx(5.0 / 5.0)
     assert results["expert"]["collisions_per_100"]["mean"] == 50.0
-    assert results["expert"]["action_switches"] == {"mean": 4.0, "std": 1.0}
+    # [3, 5]: s = sqrt(2), s / sqrt(2) = 1, t(0.975, 1) = 12.706
+    assert results["expert"]["action_switches"] == \
+        {"mean": 4.0, "std": 1.0, "ci95": [4.0 - 12.706, 4.0 + 12.706]}
+
+
+def test_every_policy_is_evaluated_on_the_same_env_seeds(tiny_run, tmp_path, monkeypatch):
+    # The claims' differences are paired by episode: episode i of each policy has one env seed.
+    import expert
+    seeds, original = [], expert.run_episodes
+
+    def recording(env, policy, episode_seeds):
+        seeds.append(list(episode_seeds))
+        return original(env, policy, episode_seeds)
+
+    monkeypatch.setattr(expert, "run_episodes", recording)
+    ailrs.run_evaluation(str(tmp_path), ailrs.load_run(tiny_run[0]))
+    assert len(seeds) == 3 and seeds[0] == seeds[1] == seeds[2] == \
+        [ailrs.EVAL_SEED_BASE, ailrs.EVAL_SEED_BASE + 1]
 
 
 def test_resume_equals_uninterrupted(tiny_run, tmp_path):
