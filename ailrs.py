@@ -1305,8 +1305,8 @@ FIGURES = (("lane_changes_normalized", "Normalized number of lane changes (paper
 
 
 def format_interval(figure, signed=False):
-    """"mean [low, high]" of a results.json figure ("n/a" without a mean, "mean [n/a]" without
-    an interval); signed: with a sign, for a difference."""
+    """A results.json figure as text, "mean [low, high]" ("n/a" without a mean, "mean [n/a]"
+    without an interval); signed: each number with its sign, for a difference."""
     if figure["mean"] is None:
         return "n/a"
     number = "{:+.2f}" if signed else "{:.2f}"
@@ -1382,9 +1382,9 @@ def plot_results(results, history, folder, curve=()):
         axes[3].plot(at, [p["eval_agreement"] for p in curve], "o-")
         axes[3].fill_between(at, *(np.array([p[k] for p in curve], dtype=float)    # None: nan
                                    for k in ("eval_agreement_low", "eval_agreement_high")),
-                             alpha=0.3, label="95 % interval")
+                             alpha=0.3)
         for ax, title in zip(axes, ("mean discriminator return", "mean D", "speed km/h",
-                                    "θ_t's agreement with the expert")):
+                                    "θ_t's agreement with the expert (95 %)")):
             ax.set_title(title)
             ax.set_xlabel("iteration")
         axes[1].legend()

@@ -591,7 +591,7 @@ def seeds_table(folders):
     verdict per seed and policy, from the paired difference on the episodes; and across the seeds
     the mean of the seeds' means with its 95 % interval over them (`ailrs.interval`, t on
     seeds - 1 degrees of freedom), and each claim judged by the seeds' mean differences (but
-    where they are all equal: BC's fit does not depend on the seed)."""
+    where they are all equal: BC's fit does not depend on the seed). One run: its rows alone."""
     import ailrs
 
     runs = [read_results(folder) for folder in folders]
@@ -602,9 +602,10 @@ def seeds_table(folders):
         cells = [ailrs.format_interval(r["policies"]["ailrs"][k]) for k, _ in SEEDS_TABLE]
         lines.append(f"| {r['seed']} | {r['eval_episodes']} | " + " | ".join(cells) + " |")
     means = [[r["policies"]["ailrs"][k]["mean"] for r in runs] for k, _ in SEEDS_TABLE]
-    lines.append(f"| {across} | | " + " | ".join(
-        "n/a" if None in m else ailrs.format_interval(ailrs.figure_of(*ailrs.interval(m)))
-        for m in means) + " |")
+    if len(runs) > 1:
+        lines.append(f"| {across} | | " + " | ".join(
+            "n/a" if None in m else ailrs.format_interval(ailrs.figure_of(*ailrs.interval(m)))
+            for m in means) + " |")
     names = [name for name in runs[0]["claims"][0] if name not in ("claim", "metric")]
     columns = [(i, claim, name) for i, claim in enumerate(ailrs.CLAIMS) for name in names]
     lines += ["", "Claims: " + "; ".join(f"claim {i + 1}, {text}" for i, (text, _, _) in
@@ -617,6 +618,8 @@ def seeds_table(folders):
             f"{r['claims'][i][name]['verdict']} "
             f"{ailrs.format_interval(r['claims'][i][name], signed=True)}"
             for i, _, name in columns) + " |")
+    if len(runs) == 1:
+        return "\n".join(lines)
     cells = []
     for i, (_, _, sign), name in columns:
         differences = [r["claims"][i][name]["mean"] for r in runs]
