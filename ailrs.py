@@ -1167,6 +1167,7 @@ def bc_accuracy(theta, mu, sigma, observations, actions):
 RESULT_METRICS = ("speed", "lane_changes", "lane_changes_normalized", "lane_change_reward",
                   "overtakes", "collisions_per_100", "return", "agreement", "action_switches")
 
+
 def evaluate(env, policy, expert, episodes, seed_base=EVAL_SEED_BASE):
     """Per-episode metrics of `policy` (a LinearPolicy, an Expert, any stateless obs → action)
     on held-out episodes (env seeds seed_base + i, in batches of BATCH_EPISODES_MAX): those of

@@ -17,6 +17,10 @@
     python tests/bench.py --gymnasium            # ailrs/Highway-v0's vector env against
                                                  # gymnasium's SyncVectorEnv (and highway-env's
                                                  # highway-fast-v0 where it is installed)
+    python tests/bench.py --seeds-table DIR ...  # the six-seed table from the runs' folders
+                                                 # (python ailrs.py --seed S --out DIR): per
+                                                 # seed and across seeds, with 95 % intervals
+                                                 # and the paper's claims judged
 
 Each speed is the best of three runs of ``--steps`` decision steps with uniformly random
 actions (episodes are reset as they end), in this one process; a batch counts the steps of all
