@@ -1328,8 +1328,8 @@ def format_results(results):
     policies, width = results["policies"], 22
     lines = [f"{'':8s}" + "".join(f"{label:>{width}s}" for label in labels)]
     for name, r in policies.items():
-        lines.append(f"{name:8s}" + "".join(f"{format_interval(r[k]):>{width}s}"
-                                            for k in RESULT_METRICS))
+        lines.append(f"{name:8s}" + "".join(f" {format_interval(r[k]):>{width - 1}s}"
+                                            for k in RESULT_METRICS))   # a space, however wide
     lines += ["", f"The paper's claims, from the paired difference policy - expert on the same "
               f"{results['eval_episodes']} episodes, mean [95 % interval]:",
               *format_claims(results["claims"])]

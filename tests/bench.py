@@ -17,6 +17,9 @@
     python tests/bench.py --gymnasium            # ailrs/Highway-v0's vector env against
                                                  # gymnasium's SyncVectorEnv (and highway-env's
                                                  # highway-fast-v0 where it is installed)
+    python tests/bench.py --curve-table DIR ...  # the runs' learning curve: mean agreement
+                                                 # over the seeds at each point, with its 95 %
+                                                 # interval, beside the final table's
     python tests/bench.py --seeds-table DIR ...  # the six-seed table from the runs' folders
                                                  # (python ailrs.py --seed S --out DIR): per
                                                  # seed and across seeds, with 95 % intervals
@@ -638,6 +641,38 @@ def seeds_table(folders):
     return "\n".join(lines)
 
 
+def curve_table(folders):
+    """The learning curve of the runs in `folders` as a Markdown table: at each iteration where
+    theta_t was evaluated, the seeds' mean agreement with its 95 % interval over the seeds, and
+    the lowest and highest seed; then the final table's agreement (results.json, on its own
+    held-out episodes) the same way, to set the curve's last point beside."""
+    import csv
+
+    import ailrs
+
+    curves = []
+    for folder in folders:
+        with open(Path(folder) / "progress.csv", encoding="utf-8", newline="") as file:
+            curves.append({int(row["iteration"]) + 1: float(row["eval_agreement"])
+                           for row in csv.DictReader(file) if row["eval_agreement"]})
+    finals = [read_results(folder)["policies"]["ailrs"]["agreement"]["mean"] for folder in folders]
+    at = sorted(set.intersection(*(set(c) for c in curves)))
+    with open(Path(folders[0]) / "progress.csv", encoding="utf-8", newline="") as file:
+        episodes = {row["curve_episodes"] for row in csv.DictReader(file) if row["curve_episodes"]}
+    cells = [[c[i] for c in curves] for i in at]
+    lines = ["| iteration | " + " | ".join(map(str, at)) + " | final table |",
+             "| --- " * (len(at) + 2) + "|",
+             f"| mean of {len(folders)} seeds | " + " | ".join(
+                 ailrs.format_interval(ailrs.figure_of(*ailrs.interval(v)))
+                 for v in cells + [finals]) + " |",
+             "| lowest – highest | " + " | ".join(f"{min(v):.2f}–{max(v):.2f}"
+                                                  for v in cells + [finals]) + " |",
+             "", f"θ_t's agreement on {', '.join(sorted(episodes))} held-out episodes a point "
+             "(progress.csv's eval_agreement), and the final table's on its own; the interval is "
+             "over the seeds."]
+    return "\n".join(lines)
+
+
 def _line_reader(stream):
     """A queue of a text stream's lines (without newline), filled by a daemon thread."""
     import queue
@@ -677,10 +712,19 @@ def main(argv=None):
     parser.add_argument("--pool-child", choices=("ours", "stdlib"), help=argparse.SUPPRESS)
     parser.add_argument("--gymnasium", action="store_true",
                         help="ailrs/Highway-v0's vector env against SyncVectorEnv (needs gymnasium)")
+    parser.add_argument("--curve-table", nargs="+", metavar="DIR",
+                        help="the learning curve of these run folders: the seeds' mean agreement "
+                             "with its 95 %% interval at each point, and the final table's")
     parser.add_argument("--seeds-table", nargs="+", metavar="DIR",
                         help="the six-seed table from these run folders' results.json: per seed "
                              "and across seeds, with 95 %% intervals and the claims' verdicts")
     args = parser.parse_args(argv)
+    if args.curve_table:
+        try:
+            print(curve_table(args.curve_table))
+        except (OSError, KeyError, ValueError) as error:
+            parser.exit(2, f"tests/bench.py: {error}\n")
+        return 0
     if args.seeds_table:
         try:
             print(seeds_table(args.seeds_table))

@@ -34,6 +34,7 @@ own process.
 """
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -55,6 +56,7 @@ PEER = "pip install torch==2.13.0 imitation==1.0.1 stable-baselines3==2.2.1"
 
 # imitation's documented GAIL example (docs/algorithms/gail.rst of imitation 1.0.1), on 8 envs.
 N_ENVS = 8
+PEER_EVAL_EPISODES = 20   # held-out episodes a score (the experiment's default is more)
 PPO_SETTINGS = dict(batch_size=64, ent_coef=0.0, learning_rate=0.0004, gamma=0.95, n_epochs=5)
 GAIL_SETTINGS = dict(demo_batch_size=1024, gen_replay_buffer_capacity=512,
                      n_disc_updates_per_round=8)
@@ -334,7 +336,9 @@ def main(argv=None):
         except ImportError as error:
             parser.exit(2, f"peer_gail.py: error: GAIL needs the peer's packages ({error.name} "
                            f"is missing): {PEER} (in a separate venv; see the docstring)\n")
-    config = ailrs.Config()
+    # Scored on 20 held-out episodes, as the figures of the README and the key were measured
+    # (a GAIL run is an hour here): the experiment's default is more, for its intervals.
+    config = dataclasses.replace(ailrs.Config(), eval_episodes=PEER_EVAL_EPISODES)
     demos = ailrs.record_demonstrations(config)   # as python ailrs.py records them
     print(f"demonstrations: {len(demos)} expert episodes, {len(demos.actions)} pairs, sha256 "
           f"{demos_sha256(demos)[:16]}; {config.n_rays} rays, {config.vehicles} vehicles, "

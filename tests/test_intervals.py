@@ -5,6 +5,7 @@ learning curve's progress line, and `tests/bench.py --seeds-table`."""
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -240,3 +241,22 @@ def test_the_seeds_table_refuses_a_folder_without_intervals_in_one_line(tmp_path
             bench.main(["--seeds-table", str(folder)])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and message in err and err.count("\n") == 1, err
+
+
+def test_the_curve_table_is_the_seeds_mean_at_each_point_beside_the_final_table(tmp_path):
+    folders = []
+    for seed, points, final in ((0, (0.6, 0.7), 0.77), (1, (0.5, 0.8), 0.74), (2, (0.7, 0.9), 0.8)):
+        folder = write_run(tmp_path / f"s{seed}", seed, final, 0.3)
+        rows = ["iteration,eval_agreement,curve_episodes"] + [
+            f"{i},{points[i // 20] if i % 20 == 19 else ''},{50 if i % 20 == 19 else ''}"
+            for i in range(40)]
+        Path(folder, "progress.csv").write_text("\n".join(rows) + "\n")
+        folders.append(folder)
+    lines = bench.curve_table(folders).splitlines()
+    assert lines[0] == "| iteration | 20 | 40 | final table |"
+    # by hand: 0.6, 0.5, 0.7: mean 0.6, s 0.1, t(0.975, 2) = 4.303: ± 0.2484; the finals 0.77,
+    # 0.74, 0.80: s 0.03, ± 0.0745
+    assert lines[2].split(" | ")[1:] == ["0.60 [0.35, 0.85]", "0.80 [0.55, 1.05]",
+                                         "0.77 [0.70, 0.84] |"]
+    assert lines[3] == "| lowest – highest | 0.50–0.70 | 0.70–0.90 | 0.74–0.80 |"
+    assert "on 50 held-out episodes a point" in lines[-1]
