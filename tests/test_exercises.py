@@ -1561,6 +1561,11 @@ FIGURES_ELSEWHERE = [
      "agreement and BC's are figures the key compares an experiment with, not the answer"),
     ("README.md", r"random\s+actions: [\d.]+ km/h, [\d.]+ collisions/100",
      "expert.py --compare's random actions, not a policy's switches"),
+    ("README.md", r"The paper's two claims, read from the paired difference[^#]*?action\.",
+     "the first screen's claims, of the same run as its comparison (seed 0)"),
+    ("README.md", r"\*\*What holds, and what is within noise\.\*\*[^#]*?episodes of\s+100\.",
+     "the paper's claims over the six seeds, which the README states (its tables are the key's)"),
+    ("tests/test_intervals.py", r"(?s).*", "the interval's tests: hand-made data, no run's"),
     ("ailrs.py", r":3\.0f\}", "a format"),
     ("tests/bench.py", r"\(3\.0x\)|0\.79-1\.02 s an iteration|4\.5-6\.3x",
      "speeds and times of the benchmarks"),
@@ -1687,24 +1692,25 @@ def test_the_readmes_key_blocks_hold_the_answers_and_agree_with_their_runs():
     # the answers: the six seeds' table, the learning curve and the sample log, the oracle's
     # runs and conclusion, DAgger's ceiling, BC's switches against the expert's, only alpha/nu
     # mattering, the mean's effect on a crash, the GAIL comparison
-    for answer in ("| seed | speed km/h", "| learning curve, iteration |", readme.SAMPLE_RUN,
-                   "It climbs and the seeds draw together", "agreement, oracle reward",
+    for answer in ("| seed | episodes | speed km/h", "| iteration | 20 | 40 |", readme.SAMPLE_RUN,
+                   "the curve's interval overlaps the final table's", "agreement, oracle reward",
                    "stops AILRS short", "about 0.86", "BC switches", "only the ratio α/ν matters",
                    "crashing early", "7.6 times less CPU"):
         assert answer not in kept and answer in marked, answer
     # The oracle's runs, beside the six seeds' agreement (the same runs' figures).
-    seeds = readme.table("The paper's comparison at six seeds")
+    seeds = readme.tables("The paper's comparison at six seeds")[0]
     del seeds["seed"]
     oracle_table = readme.table("A weak reward, or a starved search? The oracle diagnostic")
     assert oracle_table.pop("seed") == list(seeds)
-    discriminator = [float(x) for x in oracle_table["agreement, discriminator's reward"]]
-    oracle = [float(x) for x in oracle_table["agreement, oracle reward"]]
-    assert discriminator == [float(cells[6]) for cells in seeds.values()]
+    discriminator = oracle_table["agreement, discriminator's reward"]
+    oracle = oracle_table["agreement, oracle reward"]
+    assert discriminator == [cells[-1] for cells in seeds.values()]
     oracle_text = " ".join(readme.readme_section(
         "A weak reward, or a starved search? The oracle diagnostic").split())
-    assert (f"The oracle reaches {sum(oracle) / len(oracle):.2f} on average against AILRS's "
-            f"{sum(discriminator) / len(discriminator):.2f}, and less at two seeds") in oracle_text
-    assert sum(o < d for o, d in zip(oracle, discriminator)) == 2
+    assert (f"The oracle reaches {oracle[-1]} over the seeds against AILRS's "
+            f"{discriminator[-1]}, and less at two seeds") in oracle_text
+    assert sum(readme.mean_of(o) < readme.mean_of(d)
+               for o, d in zip(oracle[:-1], discriminator[:-1])) == 2
     # BC's switches, as the sample printed them.
     rows = readme.sample_rows()
     expert, bc = (dict(zip(readme.COLUMNS, rows[k])) for k in ("expert", "bc"))

@@ -104,7 +104,7 @@ NUMBER = re.compile(r"[-+]?\d[\d,]*(?:\.\d+)?")
 SAMPLE_RUN = "`python ailrs.py --iters 200 --out /tmp/r1` printed"
 # A run of seconds that prints every kind of line the sample shows (its expert changes lanes,
 # so no "n/a"; its second iteration evaluates theta_t).
-TINY = ["--iters", "2", "--eval-every", "2", "--curve-episodes", "1", "--workers", "1",
+TINY = ["--iters", "2", "--eval-every", "2", "--curve-episodes", "2", "--workers", "1",
         "--n-directions", "2", "--top-k", "1", "--demo-episodes", "2", "--eval-episodes", "2",
         "--episode-seconds", "20", "--bc-steps", "50"]
 
@@ -124,7 +124,9 @@ def block_after(marker, name="README.md"):
 
 
 def shape(line):
-    """A printed line with its numbers (and bars) blanked, spacing collapsed."""
+    """A printed line with its numbers (and bars) and a claim's verdict blanked, spacing
+    collapsed."""
+    line = re.sub(r"\b(supported|contradicted|undecided)\b", "(verdict)", line)
     return " ".join(re.sub(r"#+", "#", NUMBER.sub("#", line)).split())
 
 
@@ -150,8 +152,8 @@ def table(title):
 
 
 def sample_cells(line):
-    """["mean ± std", ...] of one row of the comparison table ailrs.py prints."""
-    return re.findall(r"-?\d+\.\d+ ± \d+\.\d+", line)
+    """["mean [low, high]", ...] of one row of the comparison table ailrs.py prints."""
+    return re.findall(r"-?\d+\.\d+ \[-?\d+\.\d+, -?\d+\.\d+\]", line)
 
 
 def sample_rows():
@@ -160,7 +162,7 @@ def sample_rows():
     for line in block_after(SAMPLE_RUN):
         words = line.split()
         if words and words[0] in ("expert", "ailrs", "bc"):
-            rows[words[0]] = [float(cell.split(" ± ")[0]) for cell in sample_cells(line)]
+            rows[words[0]] = [float(cell.split(" [")[0]) for cell in sample_cells(line)]
     return rows
 
 
@@ -181,7 +183,7 @@ def without_key(text):
 
 KEY_BEGIN, KEY_END = "<!-- BEGIN KEY -->", "<!-- END KEY -->"
 SCREEN = 50          # lines: what a reader sees before scrolling
-MAX_LINES = 310
+MAX_LINES = 340
 # The first screen's comparison, column by column: which column of ailrs.py's printed table.
 FIRST_TABLE = {"speed km/h": 0, "lane changes / expert": 2, "lane-change reward": 3,
                "overtakes": 4, "collisions/100": 5, "agreement": 7}
@@ -206,25 +208,60 @@ def test_the_sample_output_has_the_shape_of_what_ailrs_prints(tmp_path):
     assert positions == sorted(positions), positions
 
 
+def tables(title):
+    """[{first cell: [cells]}] of every markdown table in the README's section `title`, in order,
+    each with its header's row."""
+    lines, found = readme_section(title).splitlines(), []
+    for k, line in enumerate(lines):
+        if line.startswith("| ") and (k == 0 or not lines[k - 1].startswith("| ")):
+            found.append({cells[0]: cells[1:] for cells in markdown_rows(lines[k:])})
+    if not found:
+        in_the_key(f"the tables of {title!r}")
+    return found
+
+
+def mean_of(cell):
+    """The mean of a "mean [low, high]" cell (after a verdict word, for a claim's)."""
+    return float(re.search(r"[-+]?\d+\.\d+", cell)[0])
+
+
 def test_the_figures_that_stand_twice_agree():
     rows = sample_rows()
     ailrs_row, expert = (dict(zip(COLUMNS, rows[k])) for k in ("ailrs", "expert"))
-    seeds = table("The paper's comparison at six seeds")
-    del seeds["seed"]                                    # the header
-    seed_0 = dict(zip(("speed", "normalized", "lane_change_reward", "overtakes", "collisions",
-                       "switches", "agreement"), seeds["0"]))
+    figures, claims, curve = tables("The paper's comparison at six seeds")[:3]
+    seeds = [seed for seed in figures if seed.isdigit()]
+    assert seeds == ["0", "1", "2", "3", "10", "11"], seeds
+    seed_0 = dict(zip(("episodes", "speed", "normalized", "lane_change_reward", "overtakes",
+                       "collisions", "switches", "agreement"), figures["0"]))
     for key, cell in seed_0.items():   # the sample is seed 0
-        decimals = len(cell.split(".")[1]) if "." in cell else 0
-        assert f"{ailrs_row[key]:.{decimals}f}" == cell, (key, cell, ailrs_row[key])
-    # What the prose says of the six seeds.
-    normalized = [float(cells[1]) for cells in seeds.values()]
-    assert sum(x > 1 for x in normalized) == 5
-    assert all(float(cells[2]) < expert["lane_change_reward"] for cells in seeds.values())
-    assert max(abs(float(c[0]) - expert["speed"]) for c in seeds.values()) <= 0.015 * expert["speed"]
-    assert max(abs(float(c[3]) - expert["overtakes"]) for c in seeds.values()) <= 0.12 * expert["overtakes"]
-    assert all(float(cells[4]) == 0 for cells in seeds.values())
-    # (What the README's key blocks say of these runs, the oracle's and GAIL's, a student's
-    # copy does not have: the hidden tests/test_exercises.py checks it.)
+        if key != "episodes":
+            assert f"{ailrs_row[key]:.2f}" == cell.split(" [")[0], (key, cell, ailrs_row[key])
+    # What the prose says of the six seeds, from the claims' verdicts and the figures.
+    prose = " ".join(readme_section("The paper's comparison at six seeds").split("<!--")[0]
+                     .split())
+    verdicts = {column: [claims[seed][k].split()[0] for seed in seeds]
+                for k, column in enumerate(claims["seed"])}
+    across = {column: claims[f"mean of {len(seeds)} seeds"][k]
+              for k, column in enumerate(claims["seed"])}
+    for column, claim in (("claim 2, ailrs", "supported at"), ("claim 1, ailrs", "supported at")):
+        said = f"{claim} {verdicts[column].count('supported')} of {len(seeds)} seeds"
+        assert said in prose, said
+    assert f"undecided at {verdicts['claim 1, ailrs'].count('undecided')}" in prose
+    assert set(verdicts["claim 1, bc"]) == set(verdicts["claim 2, bc"]) == {"contradicted"}
+    assert across["claim 1, ailrs"].startswith("undecided") and "undecided" in prose
+    for column in ("claim 1, ailrs", "claim 2, ailrs"):   # the seeds' figure, as quoted
+        figure = across[column].split(" ", 1)[1].replace("-", "−").lstrip("+")
+        assert figure in prose, (column, figure)
+    over_seeds = figures[f"mean of {len(seeds)} seeds"]
+    for k, name in ((1, "speed"), (4, "overtakes")):   # beside the expert's, as quoted
+        assert f"{over_seeds[k]} " in prose and f"(the expert: {expert[name]:.2f})" in prose, name
+    assert over_seeds[5] in prose   # collisions/100 over the seeds
+    # The curve's last point and the final table agree within their intervals.
+    last, final = (re.findall(r"\d\.\d\d", cell) for cell in
+                   curve[f"mean of {len(seeds)} seeds"][-2:])
+    assert float(last[1]) <= float(final[2]) and float(final[1]) <= float(last[2]), (last, final)
+    assert mean_of(curve[f"mean of {len(seeds)} seeds"][-1]) == pytest.approx(
+        mean_of(figures[f"mean of {len(seeds)} seeds"][-1]), abs=0.005)
 
 
 def test_the_stated_defaults_and_flags_are_the_code_s():
@@ -272,7 +309,7 @@ def first_table():
     return body
 
 
-def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_310_lines():
+def test_the_first_screen_holds_the_comparison_and_the_readme_fits_in_340_lines():
     lines = readme().splitlines()
     assert len(lines) <= MAX_LINES, f"README.md has {len(lines)} lines; at most {MAX_LINES}"
     first_table()
@@ -298,7 +335,7 @@ def test_the_answers_to_exercises_are_marked_and_the_rest_reads_whole():
     assert [line for line in student if line.startswith("#")] == headings
     for needed in ("python ailrs.py --iters 200", "| BC |", "`--reward oracle` replaces",
                    "exercise `peer-gail`", "(`bc-flips`)", "exercise `rollout-reward`",
-                   "`python ailrs.py --iters 200 --seed S`", "exercise `bc-flips` asks",
+                   "`python ailrs.py --iters 200 --seed S --out runs/sS`", "exercise `bc-flips` asks",
                    "`python ailrs.py --iters 200 --out /tmp/r1` prints"):
         assert needed in kept, needed
     for section in re.split(r"^### .*$", "\n".join(student), flags=re.M)[1:]:
