@@ -825,8 +825,7 @@ class Sandbox:
         out, back = self.process.stdin.fileno(), self.process.stdout.fileno()
         wait = self._waiter(time.monotonic() + self.seconds, where)
 
-        encode = codec.Encoder(callbacks=True,
-                               scenes={key: recipe for key, (recipe, *_) in SCENES.items()})
+        encode = codec.Encoder(callbacks=True, scenes=SCENES)
         try:
             request = {"call": [module, qualname], "args": encode(tuple(args)),
                        "kwargs": encode(dict(kwargs)), "outputs": OUTPUTS.get(where, ())}
@@ -883,9 +882,10 @@ class Sandbox:
 # back from the sandbox onto the check's object.
 OUTPUTS = {"ailrs.RunningStat._combine": ("count", "mean", "m2"),
            "ailrs.RunningStat.push_batch": ("count", "mean", "m2")}
-# The highway scenes a check made (`scene`): a space among a call's arguments travels as its
-# recipe, and the sandbox makes the same space with the copy's highway.py.
-SCENES = {}
+# The highway scenes a check made (`scene`), {id of the space: its recipe}: a space among a
+# call's arguments travels as its recipe, and the sandbox makes the same space with the copy's
+# highway.py. SCENE_WORLDS keeps each (env, space) alive, so that no id is reused meanwhile.
+SCENES, SCENE_WORLDS = {}, []
 
 
 def scene(config, seed, actions=()):
@@ -894,7 +894,8 @@ def scene(config, seed, actions=()):
     import sandbox as codec
     recipe = {"config": dict(config), "seed": int(seed), "actions": [int(a) for a in actions]}
     env, space = codec.highway_scene(**recipe)
-    SCENES[id(space)] = (recipe, env, space)   # kept: an id is never reused while it is here
+    SCENES[id(space)] = recipe
+    SCENE_WORLDS.append((env, space))
     return env, space
 
 

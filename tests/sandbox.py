@@ -92,7 +92,7 @@ class Encoder:
     references (a result that is an argument comes back as that argument)."""
 
     def __init__(self, known=None, callbacks=False, scenes=None):
-        self.arrays, self.array_objects, self.objects, self.callbacks = [], [], [], []
+        self.arrays, self.objects, self.callbacks = [], [], []
         self.memo, self.keep, self.known = {}, [], dict(known or {})
         self.allow_callbacks, self.scenes = callbacks, scenes or {}
 
@@ -115,7 +115,6 @@ class Encoder:
             if value.dtype.hasobject:
                 raise TypeError("an array of Python objects cannot be sent")
             self.arrays.append(value)
-            self.array_objects.append(value)
             return self._remember(value, {"array": len(self.arrays) - 1})
         if isinstance(value, (list, tuple)):
             return {"list" if isinstance(value, list) else "tuple": [self(v) for v in value]}
